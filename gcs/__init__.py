@@ -1,0 +1,1 @@
+"""The formation service: controllers (pure math), links (MAVLink, Zenoh), the service."""

@@ -1,0 +1,1 @@
+"""The formation controllers as pure math: numpy, casadi and osqp only (no I/O, no clocks)."""

@@ -1,0 +1,1 @@
+"""Edges of the service: MAVLink to each vehicle, Zenoh between agents and viewers."""

@@ -1,0 +1,147 @@
+"""``mavswarm``: one console script, one subcommand per job (DESIGN.md section 6).
+
+This module owns the command-line contract: every flag is declared here, and each
+subcommand's implementation is imported only when that subcommand runs, so ``--help`` is
+fast and a room's heavy dependencies load only when needed. Each implementation is a
+function ``run(args: argparse.Namespace) -> int`` (the exit code).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import math
+import sys
+from typing import Callable, Sequence
+
+__all__ = ["main", "build_parser"]
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(v) or v <= 0.0:
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
+    return v
+
+
+def _finite_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
+    return v
+
+
+def _int_range(lo: int, hi: int) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"must be in {lo}..{hi}, got {v}")
+        return v
+    return parse
+
+
+def _host_port(text: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
+    try:
+        p = int(port)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"bad port in {text!r}") from None
+    if not 1 <= p <= 65535:
+        raise argparse.ArgumentTypeError(f"port out of range in {text!r}")
+    return host, p
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+                   help="logging level (default INFO)")
+
+
+def _add_vehicle(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("vehicle", help="run one SITL quadrotor that speaks MAVLink 2 over UDP",
+                       description="Run one simulated quadrotor. It binds 127.0.0.1:(base+sysid) "
+                       "and serves every MAVLink peer that sends it a packet.")
+    p.add_argument("--sysid", type=_int_range(1, 250), required=True, help="MAVLink system id (1..250)")
+    p.add_argument("--port", type=_int_range(1024, 65535), default=None,
+                   help="UDP port to bind on 127.0.0.1 (default 14540 + sysid)")
+    p.add_argument("--base-port", type=_int_range(1024, 65000), default=14540,
+                   help="base of the default port formula (default 14540)")
+    p.add_argument("--speedup", type=_positive_float, default=1.0,
+                   help="simulated seconds per wall-clock second (default 1)")
+    p.add_argument("--epoch", type=_finite_float, default=None,
+                   help="wall-clock UNIX time of simulated t = 0, shared by a swarm (default: now)")
+    p.add_argument("--out", type=_host_port, action="append", default=[], metavar="HOST:PORT",
+                   help="also push all telemetry to this UDP endpoint (repeatable)")
+    p.add_argument("--model", choices=["paper", "rigid-body"], default="paper",
+                   help="dynamics model (default paper: eq. (1)-(4))")
+    p.add_argument("--x", type=_finite_float, default=0.0, help="initial east position, m (ENU)")
+    p.add_argument("--y", type=_finite_float, default=0.0, help="initial north position, m (ENU)")
+    p.add_argument("--z", type=_finite_float, default=0.0, help="initial height, m (ENU, >= 0)")
+    p.add_argument("--yaw-deg", type=_finite_float, default=0.0,
+                   help="initial yaw, degrees, ENU (0 = facing east)")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="set a vehicle parameter at start (repeatable; names as in PARAM_VALUE)")
+    _add_common(p)
+    p.set_defaults(_run="vehicles.process:run")
+
+
+def _add_sitl(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("sitl", help="start N vehicle processes and watch them",
+                       description="Start N vehicle processes (system ids 1..N, ports base+sysid), "
+                       "report each ready when its heartbeat is seen, stop all on Ctrl-C/SIGTERM.")
+    p.add_argument("--vehicles", type=_int_range(1, 250), default=None,
+                   help="number of vehicles (default: as many as the scenario has, else 3)")
+    p.add_argument("--base-port", type=_int_range(1024, 65000), default=14540,
+                   help="vehicle s binds base + s (default 14540)")
+    p.add_argument("--speedup", type=_positive_float, default=1.0, help="simulation speed-up factor")
+    p.add_argument("--scenario", default=None,
+                   help="initial positions from a scenario name (line, spiral, ...) or TOML file")
+    p.add_argument("--spacing", type=_positive_float, default=2.0,
+                   help="grid spacing in m when no scenario gives positions (default 2)")
+    p.add_argument("--model", choices=["paper", "rigid-body"], default="paper", help="dynamics model")
+    p.add_argument("--out", type=_host_port, action="append", default=[], metavar="HOST:PORT",
+                   help="every vehicle also pushes telemetry to this endpoint (repeatable)")
+    _add_common(p)
+    p.set_defaults(_run="sitl.launcher:run")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="mavswarm",
+        description="MAVLink SITL ground-control service for quadrotor swarms "
+        "(leader-follower distributed MPC).")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for add in (_add_vehicle, _add_sitl):
+        add(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=getattr(args, "log_level", "INFO"),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    module_name, func_name = args._run.split(":")
+    run = getattr(importlib.import_module(module_name), func_name)
+    try:
+        return int(run(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+    except ValueError as exc:  # bad input that only the implementation can check
+        print(f"mavswarm {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

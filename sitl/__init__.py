@@ -1,0 +1,1 @@
+"""The simulated world: launching many vehicles, scenarios, the offline runner, faults."""

@@ -1,0 +1,18 @@
+"""The one function that decides ports from system ids (DESIGN.md section 3)."""
+
+from __future__ import annotations
+
+__all__ = ["DEFAULT_BASE_PORT", "vehicle_port", "MAX_SYSID"]
+
+DEFAULT_BASE_PORT = 14540
+MAX_SYSID = 250  # MAVLink system ids are 1..255; keep 251..255 for ground stations
+
+
+def vehicle_port(sysid: int, base_port: int = DEFAULT_BASE_PORT) -> int:
+    """UDP port the vehicle with system id ``sysid`` binds on 127.0.0.1: base + sysid."""
+    if not isinstance(sysid, int) or not 1 <= sysid <= MAX_SYSID:
+        raise ValueError(f"system id must be an integer in 1..{MAX_SYSID}, got {sysid!r}")
+    port = base_port + sysid
+    if not (1024 <= base_port and port <= 65535):
+        raise ValueError(f"base port {base_port} gives port {port}, outside 1024..65535")
+    return port

@@ -1,0 +1,1 @@
+"""A simulated quadrotor: parameters, physics, onboard autopilot and its MAVLink endpoint."""

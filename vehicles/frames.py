@@ -1,0 +1,210 @@
+"""The ONLY place for frame and attitude conventions.
+
+Inside mavswarm: world ENU (x east, y north, z up), body FLU (x forward, y left, z up),
+Euler angles ZYX (roll phi, pitch theta, yaw psi) with R = Rz(psi) Ry(theta) Rx(phi),
+quaternions in (w, x, y, z) order, body to world. This is the paper's eq. (2): the thrust
+axis is the third column of R, so a positive pitch tilts the thrust toward +x.
+
+On the MAVLink wire only: world NED, body FRD. The two world frames are related by the
+constant permutation T_NED_ENU (swap x and y, negate z), the two body frames by
+T_FLU_FRD = diag(1, -1, -1), so R_ned_frd = T_NED_ENU @ R_enu_flu @ T_FLU_FRD.
+Consequences: roll keeps its sign, pitch and yaw (and their rates) change sign, and
+yaw_ned = pi/2 - yaw_enu.
+
+Local <-> geodetic uses an azimuthal-equidistant projection about a fixed home, as PX4's
+map_projection does; it is exact enough for the few hundred metres a SITL swarm flies.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+
+__all__ = [
+    "T_NED_ENU", "T_FLU_FRD", "enu_to_ned", "ned_to_enu", "flu_to_frd", "frd_to_flu",
+    "euler_to_matrix", "matrix_to_euler", "quat_to_matrix", "matrix_to_quat",
+    "euler_to_quat", "quat_to_euler", "quat_multiply", "quat_normalize",
+    "quat_enu_flu_to_ned_frd", "quat_ned_frd_to_enu_flu",
+    "euler_enu_to_ned", "euler_ned_to_enu", "yaw_enu_to_ned", "yaw_ned_to_enu",
+    "wrap_pi", "local_ned_to_geodetic", "geodetic_to_local_ned", "EARTH_RADIUS_M",
+]
+
+# x_ned = T_NED_ENU @ x_enu (its own inverse).
+T_NED_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+# x_flu = T_FLU_FRD @ x_frd (its own inverse).
+T_FLU_FRD = np.diag([1.0, -1.0, -1.0])
+EARTH_RADIUS_M = 6_371_000.0
+
+
+def enu_to_ned(v_enu: Sequence[float]) -> np.ndarray:
+    """A world vector (position, velocity, acceleration) from ENU to NED: (y, x, -z)."""
+    return np.array([v_enu[1], v_enu[0], -v_enu[2]], dtype=float)
+
+
+def ned_to_enu(v_ned: Sequence[float]) -> np.ndarray:
+    """A world vector from NED to ENU (the same permutation)."""
+    return np.array([v_ned[1], v_ned[0], -v_ned[2]], dtype=float)
+
+
+def flu_to_frd(v_flu: Sequence[float]) -> np.ndarray:
+    """A body vector (angular rate, force, torque) from FLU to FRD: (x, -y, -z)."""
+    return np.array([v_flu[0], -v_flu[1], -v_flu[2]], dtype=float)
+
+
+def frd_to_flu(v_frd: Sequence[float]) -> np.ndarray:
+    """A body vector from FRD to FLU (the same sign flip)."""
+    return np.array([v_frd[0], -v_frd[1], -v_frd[2]], dtype=float)
+
+
+def wrap_pi(angle_rad: float) -> float:
+    """Wrap an angle into [-pi, pi)."""
+    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def euler_to_matrix(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
+    """R = Rz(yaw) Ry(pitch) Rx(roll): body to world, for either frame pair."""
+    cr, sr = math.cos(roll_rad), math.sin(roll_rad)
+    cp, sp = math.cos(pitch_rad), math.sin(pitch_rad)
+    cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
+    return np.array([
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+        [-sp, cp * sr, cp * cr],
+    ])
+
+
+def matrix_to_euler(r: np.ndarray) -> tuple[float, float, float]:
+    """(roll, pitch, yaw) of a ZYX rotation matrix; pitch in [-pi/2, pi/2]."""
+    pitch = math.asin(max(-1.0, min(1.0, -float(r[2, 0]))))
+    roll = math.atan2(float(r[2, 1]), float(r[2, 2]))
+    yaw = math.atan2(float(r[1, 0]), float(r[0, 0]))
+    return roll, pitch, yaw
+
+
+def quat_normalize(q: Sequence[float]) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) with w >= 0; raises on a zero or non-finite input."""
+    qa = np.asarray(q, dtype=float)
+    n = float(np.linalg.norm(qa))
+    if qa.shape != (4,) or not math.isfinite(n) or n < 1e-9:
+        raise ValueError(f"not a usable quaternion: {q!r}")
+    qa = qa / n
+    return -qa if qa[0] < 0.0 else qa
+
+
+def quat_to_matrix(q: Sequence[float]) -> np.ndarray:
+    """Rotation matrix of a unit quaternion (w, x, y, z)."""
+    w, x, y, z = (float(c) for c in q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def matrix_to_quat(r: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z), w >= 0, of a rotation matrix (Shepperd's method)."""
+    tr = float(r[0, 0] + r[1, 1] + r[2, 2])
+    if tr > 0.0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = [0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s]
+    elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2])
+        q = [(r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s]
+    elif r[1, 1] > r[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2])
+        q = [(r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s]
+    else:
+        s = 2.0 * math.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
+        q = [(r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s]
+    return quat_normalize(q)
+
+
+def euler_to_quat(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
+    """Quaternion (w, x, y, z) of ZYX Euler angles."""
+    cr, sr = math.cos(roll_rad / 2), math.sin(roll_rad / 2)
+    cp, sp = math.cos(pitch_rad / 2), math.sin(pitch_rad / 2)
+    cy, sy = math.cos(yaw_rad / 2), math.sin(yaw_rad / 2)
+    return quat_normalize([
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    ])
+
+
+def quat_to_euler(q: Sequence[float]) -> tuple[float, float, float]:
+    """ZYX Euler angles (roll, pitch, yaw) of a quaternion (w, x, y, z)."""
+    return matrix_to_euler(quat_to_matrix(q))
+
+
+def quat_multiply(a: Sequence[float], b: Sequence[float]) -> np.ndarray:
+    """Hamilton product a * b, both (w, x, y, z)."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return np.array([
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ])
+
+
+def quat_enu_flu_to_ned_frd(q_enu_flu: Sequence[float]) -> np.ndarray:
+    """Body-to-world attitude from ENU/FLU (inside) to NED/FRD (MAVLink)."""
+    return matrix_to_quat(T_NED_ENU @ quat_to_matrix(q_enu_flu) @ T_FLU_FRD)
+
+
+def quat_ned_frd_to_enu_flu(q_ned_frd: Sequence[float]) -> np.ndarray:
+    """Body-to-world attitude from NED/FRD (MAVLink) to ENU/FLU (inside)."""
+    return matrix_to_quat(T_NED_ENU @ quat_to_matrix(quat_normalize(q_ned_frd)) @ T_FLU_FRD)
+
+
+def yaw_enu_to_ned(yaw_enu_rad: float) -> float:
+    """Heading: ENU yaw is from east, counter-clockwise; NED yaw from north, clockwise."""
+    return wrap_pi(math.pi / 2.0 - yaw_enu_rad)
+
+
+def yaw_ned_to_enu(yaw_ned_rad: float) -> float:
+    """Inverse of yaw_enu_to_ned (the same map)."""
+    return wrap_pi(math.pi / 2.0 - yaw_ned_rad)
+
+
+def euler_enu_to_ned(roll_rad: float, pitch_rad: float, yaw_rad: float) -> tuple[float, float, float]:
+    """ZYX Euler angles of the same attitude in NED/FRD: (roll, -pitch, pi/2 - yaw)."""
+    return matrix_to_euler(T_NED_ENU @ euler_to_matrix(roll_rad, pitch_rad, yaw_rad) @ T_FLU_FRD)
+
+
+def euler_ned_to_enu(roll_rad: float, pitch_rad: float, yaw_rad: float) -> tuple[float, float, float]:
+    """ZYX Euler angles of the same attitude in ENU/FLU (inverse of euler_enu_to_ned)."""
+    return matrix_to_euler(T_NED_ENU @ euler_to_matrix(roll_rad, pitch_rad, yaw_rad) @ T_FLU_FRD)
+
+
+def local_ned_to_geodetic(p_ned_m: Sequence[float], home_lat_deg: float, home_lon_deg: float,
+                          home_alt_m: float) -> tuple[float, float, float]:
+    """(lat_deg, lon_deg, alt_m AMSL) of a local NED position about a home."""
+    lat0 = math.radians(home_lat_deg)
+    lon0 = math.radians(home_lon_deg)
+    x, y = p_ned_m[0] / EARTH_RADIUS_M, p_ned_m[1] / EARTH_RADIUS_M
+    c = math.hypot(x, y)
+    if c < 1e-15:
+        lat, lon = lat0, lon0
+    else:
+        sin_c, cos_c = math.sin(c), math.cos(c)
+        lat = math.asin(cos_c * math.sin(lat0) + x * sin_c * math.cos(lat0) / c)
+        lon = lon0 + math.atan2(y * sin_c, c * math.cos(lat0) * cos_c - x * math.sin(lat0) * sin_c)
+    return math.degrees(lat), math.degrees(lon), home_alt_m - float(p_ned_m[2])
+
+
+def geodetic_to_local_ned(lat_deg: float, lon_deg: float, alt_m: float, home_lat_deg: float,
+                          home_lon_deg: float, home_alt_m: float) -> np.ndarray:
+    """Local NED position of a geodetic point about a home (inverse of the above)."""
+    lat0, lon0 = math.radians(home_lat_deg), math.radians(home_lon_deg)
+    lat, lon = math.radians(lat_deg), math.radians(lon_deg)
+    cos_c = math.sin(lat0) * math.sin(lat) + math.cos(lat0) * math.cos(lat) * math.cos(lon - lon0)
+    c = math.acos(max(-1.0, min(1.0, cos_c)))
+    k = 1.0 if c < 1e-15 else c / math.sin(c)
+    north = k * (math.cos(lat0) * math.sin(lat) - math.sin(lat0) * math.cos(lat) * math.cos(lon - lon0))
+    east = k * math.cos(lat) * math.sin(lon - lon0)
+    return np.array([north * EARTH_RADIUS_M, east * EARTH_RADIUS_M, home_alt_m - alt_m])
