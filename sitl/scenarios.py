@@ -1,0 +1,185 @@
+"""Where the vehicles of a swarm start: the paper's examples, a grid, or a TOML file.
+
+For now a scenario is only its initial positions (``VehicleStart`` per vehicle); the
+references and formation offsets of the paper's examples will be added here as data too.
+
+Initial positions come from the paper, section 5 (with the errata's reading of
+Example Two: the leader's state is the 12-state ``[4, 0, ..., 0]``). Agent 1 is the
+leader; agents 2 and 3 are the followers (the graph's numbering, not the figures').
+
+A starts file lists one table per vehicle::
+
+    [[vehicle]]
+    sysid = 1
+    position = [2.0, 0.0, 0.0]   # ENU, metres, z >= 0
+    yaw_deg = 0.0                # optional, ENU (0 = facing east)
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+from sitl.ports import MAX_SYSID
+
+__all__ = [
+    "VehicleStart",
+    "ScenarioName",
+    "scenario_starts",
+    "grid_starts",
+    "load_starts_toml",
+    "resolve_starts",
+]
+
+
+@dataclass(frozen=True)
+class VehicleStart:
+    """One vehicle's system id and resting pose at simulated t = 0 (ENU, metres, radians)."""
+
+    sysid: int
+    p_enu_m: tuple[float, float, float]
+    yaw_rad: float = 0.0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.sysid, bool) or not isinstance(self.sysid, int) \
+                or not 1 <= self.sysid <= MAX_SYSID:
+            raise ValueError(f"sysid must be an integer in 1..{MAX_SYSID}, got {self.sysid!r}")
+        try:
+            p = tuple(float(v) for v in self.p_enu_m)
+        except (TypeError, ValueError):
+            raise ValueError(f"p_enu_m must be 3 numbers, got {self.p_enu_m!r}") from None
+        if len(p) != 3 or not all(math.isfinite(v) for v in p):
+            raise ValueError(f"p_enu_m must be 3 finite numbers, got {self.p_enu_m!r}")
+        if p[2] < 0.0:
+            raise ValueError(f"vehicle {self.sysid} starts below the ground: z = {p[2]} m < 0")
+        if not isinstance(self.yaw_rad, (int, float)) or not math.isfinite(self.yaw_rad):
+            raise ValueError(f"yaw_rad must be a finite number, got {self.yaw_rad!r}")
+        object.__setattr__(self, "p_enu_m", p)
+        object.__setattr__(self, "yaw_rad", float(self.yaw_rad))
+
+
+class ScenarioName(enum.Enum):
+    """The built-in scenarios: the paper's Example One (line) and Example Two (spiral)."""
+
+    LINE = "line"
+    SPIRAL = "spiral"
+
+
+_STARTS: Mapping[ScenarioName, tuple[VehicleStart, ...]] = {
+    ScenarioName.LINE: (
+        VehicleStart(1, (2.0, 0.0, 0.0)),
+        VehicleStart(2, (1.0, 0.0, 0.0)),
+        VehicleStart(3, (3.0, 0.0, 0.0)),
+    ),
+    ScenarioName.SPIRAL: (
+        VehicleStart(1, (4.0, 0.0, 0.0)),
+        VehicleStart(2, (3.0, 0.0, 0.0)),
+        VehicleStart(3, (4.5, 0.0, 0.0)),
+    ),
+}
+
+
+def scenario_starts(name: ScenarioName) -> tuple[VehicleStart, ...]:
+    """Initial positions of a built-in scenario, leader (sysid 1) first."""
+    return _STARTS[ScenarioName(name)]
+
+
+def grid_starts(n_vehicles: int, spacing_m: float) -> tuple[VehicleStart, ...]:
+    """``n_vehicles`` on the ground on a square grid (rows along +y), sysids 1..n.
+
+    Used when no scenario gives positions, so that vehicles never start inside each other.
+    """
+    if isinstance(n_vehicles, bool) or not isinstance(n_vehicles, int) \
+            or not 1 <= n_vehicles <= MAX_SYSID:
+        raise ValueError(f"number of vehicles must be in 1..{MAX_SYSID}, got {n_vehicles!r}")
+    if not math.isfinite(spacing_m) or spacing_m <= 0.0:
+        raise ValueError(f"grid spacing must be a finite number > 0 m, got {spacing_m!r}")
+    cols = math.ceil(math.sqrt(n_vehicles))
+    return tuple(
+        VehicleStart(i + 1, ((i % cols) * spacing_m, (i // cols) * spacing_m, 0.0))
+        for i in range(n_vehicles))
+
+
+_VEHICLE_KEYS = frozenset({"sysid", "position", "yaw_deg"})
+
+
+def _start_from_table(table: Any, where: str) -> VehicleStart:
+    if not isinstance(table, dict):
+        raise ValueError(f"{where}: expected a [[vehicle]] table, got {type(table).__name__}")
+    unknown = sorted(set(table) - _VEHICLE_KEYS)
+    if unknown:
+        raise ValueError(f"{where}: unknown key(s) {unknown}; allowed: {sorted(_VEHICLE_KEYS)}")
+    for key in ("sysid", "position"):
+        if key not in table:
+            raise ValueError(f"{where}: missing key {key!r}")
+    sysid = table["sysid"]
+    if isinstance(sysid, bool) or not isinstance(sysid, int):
+        raise ValueError(f"{where}: sysid must be an integer, got {sysid!r}")
+    position = table["position"]
+    if not isinstance(position, list) or len(position) != 3 or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in position):
+        raise ValueError(f"{where}: position must be [x, y, z] (3 numbers, m, ENU), got {position!r}")
+    yaw_deg = table.get("yaw_deg", 0.0)
+    if isinstance(yaw_deg, bool) or not isinstance(yaw_deg, (int, float)):
+        raise ValueError(f"{where}: yaw_deg must be a number, got {yaw_deg!r}")
+    try:
+        return VehicleStart(sysid, tuple(position), math.radians(yaw_deg))
+    except ValueError as exc:
+        raise ValueError(f"{where}: {exc}") from None
+
+
+def load_starts_toml(path: str | Path) -> tuple[VehicleStart, ...]:
+    """Read vehicle starts from a TOML file (format in the module docstring), sorted by sysid.
+
+    Every problem (missing file, TOML syntax, missing or unknown keys, bad numbers,
+    duplicate system ids) is a ``ValueError`` that names the file and the vehicle.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ValueError(f"cannot read starts file {str(path)!r}: {exc.strerror or exc}") from None
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: not valid TOML: {exc}") from None
+    unknown = sorted(set(doc) - {"vehicle"})
+    if unknown:
+        raise ValueError(f"{path}: unknown top-level key(s) {unknown}; expected [[vehicle]] tables")
+    tables = doc.get("vehicle")
+    if not isinstance(tables, list) or not tables:
+        raise ValueError(f"{path}: no vehicles: expected at least one [[vehicle]] table")
+    starts = [_start_from_table(t, f"{path}: vehicle #{i + 1}") for i, t in enumerate(tables)]
+    seen: dict[int, int] = {}
+    for i, s in enumerate(starts):
+        if s.sysid in seen:
+            raise ValueError(f"{path}: vehicle #{i + 1} repeats sysid {s.sysid} "
+                             f"(already used by vehicle #{seen[s.sysid] + 1})")
+        seen[s.sysid] = i
+    return tuple(sorted(starts, key=lambda s: s.sysid))
+
+
+def resolve_starts(scenario: str | None, n_vehicles: int | None,
+                   spacing_m: float, default_n: int = 3) -> tuple[VehicleStart, ...]:
+    """The starts ``mavswarm sitl`` uses: a scenario name, a ``.toml`` file, or a grid.
+
+    With a scenario, ``n_vehicles`` (if given) must match the number it defines: silently
+    dropping or inventing vehicles would run a different experiment than the one asked for.
+    """
+    if scenario is None:
+        return grid_starts(default_n if n_vehicles is None else n_vehicles, spacing_m)
+    names = [s.value for s in ScenarioName]
+    if scenario in names:
+        starts = scenario_starts(ScenarioName(scenario))
+    elif scenario.endswith(".toml") or Path(scenario).exists():
+        starts = load_starts_toml(scenario)
+    else:
+        raise ValueError(f"unknown scenario {scenario!r}: expected one of {names} or a .toml file")
+    if n_vehicles is not None and n_vehicles != len(starts):
+        raise ValueError(f"scenario {scenario!r} defines {len(starts)} vehicles, "
+                         f"but --vehicles {n_vehicles} was given")
+    return starts
