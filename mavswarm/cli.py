@@ -112,6 +112,8 @@ def _add_sitl(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--model", choices=["paper", "rigid-body"], default="paper", help="dynamics model")
     p.add_argument("--out", type=_host_port, action="append", default=[], metavar="HOST:PORT",
                    help="every vehicle also pushes telemetry to this endpoint (repeatable)")
+    p.add_argument("--ready-timeout", type=_positive_float, default=None, metavar="S",
+                   help="seconds to wait for every vehicle's heartbeat (default 30 + 1.5 N)")
     _add_common(p)
     p.set_defaults(_run="sitl.launcher:run")
 
