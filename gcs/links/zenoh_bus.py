@@ -1,0 +1,465 @@
+"""The formation service's Zenoh bus: sessions, neighbour state, telemetry, commands, liveliness.
+
+Agents talk to each other only through this bus (DESIGN.md section 4), so each agent can run
+in its own process or machine. One ``ZenohBus`` is one Zenoh session; it can host one agent
+(``declare_agent``) or many (the in-process service), and it keeps a "latest value wins"
+table per sender for what it subscribes to. Zenoh runs the callbacks on its own threads:
+they decode, take one lock, update a table and return.
+
+Commands use a Zenoh *queryable* on ``mavswarm/<swarm>/cmd`` rather than a command topic plus
+a reply topic: a query is addressed, carries its payload, and its reply goes back to that one
+querier with a timeout, so a viewer learns "no service answered" without any correlation
+table, and two viewers never see each other's acknowledgements.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import re
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass
+from enum import Enum
+from typing import Callable, Iterable
+
+import numpy as np
+import zenoh
+
+from gcs.links.codec import (
+    DecodeError, InfoPattern, Kind, RejectReason, StateFull, StateLimited, Telemetry, decode,
+    encode_state_full, encode_state_limited, encode_telemetry,
+)
+from gcs.links.command_codec import (
+    Command, CommandReply, ReplyStatus, encode_command, encode_command_reply,
+)
+from gcs.links.keys import Role, SwarmKeys, parse_agent_key, parse_alive_key
+
+__all__ = ["SessionMode", "BusConfig", "to_zenoh_config", "ZenohBus", "AgentPort",
+           "KeyCounters", "CommandTimeout", "poll_until"]
+
+log = logging.getLogger(__name__)
+
+_ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/\S+$")
+_STATE_KINDS = frozenset({Kind.STATE_LIMITED, Kind.STATE_FULL})
+_TELEM_KINDS = frozenset({Kind.TELEMETRY})
+_CMD_KINDS = frozenset({Kind.COMMAND})
+_REPLY_KINDS = frozenset({Kind.COMMAND_REPLY})
+_U32 = 0xFFFFFFFF
+
+
+class SessionMode(Enum):
+    PEER = "peer"
+    CLIENT = "client"
+    ROUTER = "router"
+
+
+@dataclass(frozen=True, slots=True)
+class BusConfig:
+    """How to open the session. The embedded default is a peer with explicit loopback TCP
+    endpoints and multicast scouting off (multicast does not work on loopback here); gossip
+    stays on so that peers which connect to one listener learn of, and connect to, each
+    other (a peer-to-peer mesh). Another machine is only other endpoints."""
+
+    swarm: str = "default"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    mode: SessionMode = SessionMode.PEER
+    multicast_scouting: bool = False
+    gossip: bool = True
+
+    def __post_init__(self) -> None:
+        SwarmKeys(self.swarm)  # validates the name
+        object.__setattr__(self, "mode", SessionMode(self.mode))
+        for name in ("listen", "connect"):
+            eps = getattr(self, name)
+            if isinstance(eps, str) or not all(isinstance(e, str) and _ENDPOINT_RE.match(e)
+                                               for e in eps):
+                raise ValueError(f"{name} must be endpoints like 'tcp/127.0.0.1:7447', got {eps!r}")
+            object.__setattr__(self, name, tuple(eps))
+        if self.mode is SessionMode.CLIENT and (self.listen or not self.connect):
+            raise ValueError("a client session listens on nothing and needs connect endpoints")
+        if not (self.listen or self.connect or self.multicast_scouting):
+            raise ValueError("no listen or connect endpoint and no multicast: the session "
+                             "could never meet anyone")
+
+    @classmethod
+    def loopback(cls, swarm: str, listen_port: int | None,
+                 connect_ports: Iterable[int] = ()) -> BusConfig:
+        """Peer on ``tcp/127.0.0.1:<listen_port>`` connecting to the given local ports."""
+        listen = () if listen_port is None else (f"tcp/127.0.0.1:{int(listen_port)}",)
+        return cls(swarm=swarm, listen=listen,
+                   connect=tuple(f"tcp/127.0.0.1:{int(p)}" for p in connect_ports))
+
+
+def to_zenoh_config(cfg: BusConfig) -> zenoh.Config:
+    """The zenoh.Config for ``cfg`` (every setting written explicitly, nothing inherited)."""
+    doc = {
+        "mode": cfg.mode.value,
+        "listen": {"endpoints": list(cfg.listen)},
+        "connect": {"endpoints": list(cfg.connect)},
+        "scouting": {
+            "multicast": {"enabled": cfg.multicast_scouting},
+            "gossip": {"enabled": cfg.gossip},
+        },
+    }
+    return zenoh.Config.from_json5(json.dumps(doc))
+
+
+@dataclass(frozen=True, slots=True)
+class KeyCounters:
+    """Traffic on one key expression, as seen by this session."""
+
+    messages: int = 0
+    bytes: int = 0
+    rejected: int = 0  # payloads that failed to decode (received side only)
+    stale: int = 0  # decoded but not newer than what the table holds
+
+
+class CommandTimeout(TimeoutError):
+    """No service answered a command within the timeout."""
+
+
+def poll_until(predicate: Callable[[], bool], timeout_s: float, interval_s: float = 0.01) -> bool:
+    """Readiness by observation: True as soon as ``predicate()`` holds, False at the deadline."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        if predicate():
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(interval_s)
+
+
+StateMsg = StateLimited | StateFull
+
+
+class AgentPort:
+    """One agent on the bus: its liveliness token and its publishers. Made by ``declare_agent``."""
+
+    def __init__(self, bus: ZenohBus, sysid: int, role: Role) -> None:
+        self.bus, self.sysid, self.role = bus, sysid, role
+        s, k = bus._require_session(), bus.keys
+        self._state_key, self._telem_key = k.state(sysid), k.telemetry(sysid)
+        self._state_pub = s.declare_publisher(self._state_key, express=True)
+        self._telem_pub = s.declare_publisher(self._telem_key)
+        self._token = s.liveliness().declare_token(k.alive(role, sysid))
+        self._state_seq = 0
+        self._telem_seq = 0
+        self._closed = False
+
+    def publish_state(self, info: InfoPattern, t_sim_s: float, x_tr, plan_tr_m_s2) -> int:
+        """Send x_tr(k-1) and, by ``info``, the whole plan (P2) or its first row (P3).
+        Returns the payload size in bytes. Bad input raises ValueError and sends nothing."""
+        self._check_open()
+        seq = self._state_seq
+        if InfoPattern(info) is InfoPattern.FULL:
+            buf = encode_state_full(self.sysid, seq, t_sim_s, x_tr, plan_tr_m_s2)
+        else:
+            plan = np.asarray(plan_tr_m_s2, dtype=float)
+            first = plan[0] if plan.ndim == 2 else plan
+            buf = encode_state_limited(self.sysid, seq, t_sim_s, x_tr, first)
+        self._state_pub.put(buf)
+        self._state_seq = (seq + 1) & _U32
+        self.bus._count_tx(self._state_key, len(buf))
+        return len(buf)
+
+    def publish_telemetry(self, msg: Telemetry) -> int:
+        """Send ``msg`` (its sysid must be this agent's; the port numbers it)."""
+        self._check_open()
+        if msg.sysid != self.sysid:
+            raise ValueError(f"telemetry of sysid {msg.sysid} on the port of sysid {self.sysid}")
+        buf = encode_telemetry(msg, seq=self._telem_seq)
+        self._telem_pub.put(buf)
+        self._telem_seq = (self._telem_seq + 1) & _U32
+        self.bus._count_tx(self._telem_key, len(buf))
+        return len(buf)
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RuntimeError(f"agent port {self.sysid} is closed")
+
+    def close(self) -> None:
+        """Undeclare the token (the agent shows as gone) and the publishers."""
+        if self._closed:
+            return
+        self._closed = True
+        for obj in (self._token, self._state_pub, self._telem_pub):
+            try:
+                obj.undeclare()
+            except zenoh.ZError:  # the session is already closed
+                pass
+
+
+class ZenohBus:
+    """One Zenoh session of a swarm. Use as a context manager, or ``open()`` / ``close()``.
+
+    ``node_id`` is the sender id of the commands and replies this bus sends (0 = the
+    service / an anonymous viewer).
+    """
+
+    def __init__(self, config: BusConfig, *, node_id: int = 0) -> None:
+        if not isinstance(config, BusConfig):
+            raise ValueError(f"config must be a BusConfig, got {type(config).__name__}")
+        self.config = config
+        self.keys = SwarmKeys(config.swarm)
+        self.node_id = node_id
+        self._session: zenoh.Session | None = None
+        self._lock = threading.Lock()
+        self._decls: list = []
+        self._ports: list[AgentPort] = []
+        self._tx: dict[str, KeyCounters] = {}
+        self._rx: dict[str, KeyCounters] = {}
+        self._reasons: Counter[RejectReason] = Counter()
+        self._states: dict[int, StateMsg] = {}
+        self._telemetry: dict[int, Telemetry] = {}
+        self._alive: set[tuple[Role, int]] = set()
+        self._cmd_seq = 0
+        self._warned: set[str] = set()
+
+    # ------------------------------------------------------------ session
+    def open(self) -> ZenohBus:
+        if self._session is None:
+            self._session = zenoh.open(to_zenoh_config(self.config))
+            log.info("zenoh session %s open: listen=%s connect=%s", self._session.zid(),
+                     self.config.listen, self.config.connect)
+        return self
+
+    def close(self) -> None:
+        """Undeclare everything and close the session (its tokens vanish for the others)."""
+        s, self._session = self._session, None
+        if s is None:
+            return
+        for port in self._ports:
+            port.close()
+        for d in self._decls:
+            try:
+                d.undeclare()
+            except zenoh.ZError:
+                pass
+        self._ports.clear()
+        self._decls.clear()
+        s.close()
+
+    def __enter__(self) -> ZenohBus:
+        return self.open()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _require_session(self) -> zenoh.Session:
+        if self._session is None:
+            raise RuntimeError("the bus is not open")
+        return self._session
+
+    @property
+    def session(self) -> zenoh.Session:
+        return self._require_session()
+
+    # ------------------------------------------------------------ agents and presence
+    def declare_agent(self, sysid: int, role: Role) -> AgentPort:
+        """Publishers and liveliness token of one agent (leader = sysid 1, followers >= 2)."""
+        role = Role(role)
+        if role not in (Role.LEADER, Role.FOLLOWER):
+            raise ValueError(f"an agent is LEADER or FOLLOWER, got {role.name}")
+        ok = sysid == 1 if role is Role.LEADER else isinstance(sysid, int) and 2 <= sysid <= 255
+        if isinstance(sysid, bool) or not ok:
+            raise ValueError(f"{role.name} cannot have sysid {sysid!r} (leader 1, followers 2..255)")
+        port = AgentPort(self, sysid, role)
+        self._ports.append(port)
+        return port
+
+    def declare_presence(self, role: Role, node_id: int):
+        """A liveliness token for a service or viewer; returns it (``undeclare()`` to leave)."""
+        token = self._require_session().liveliness().declare_token(self.keys.alive(role, node_id))
+        self._decls.append(token)
+        return token
+
+    # ------------------------------------------------------------ counters
+    def _count_tx(self, key: str, n: int) -> None:
+        with self._lock:
+            c = self._tx.get(key, KeyCounters())
+            self._tx[key] = dataclasses.replace(c, messages=c.messages + 1, bytes=c.bytes + n)
+
+    def _count_rx(self, key: str, n: int, *, rejected: bool = False, stale: bool = False) -> None:
+        # caller holds the lock
+        c = self._rx.get(key, KeyCounters())
+        self._rx[key] = KeyCounters(c.messages + 1, c.bytes + n, c.rejected + rejected,
+                                    c.stale + stale)
+
+    def tx_counters(self) -> dict[str, KeyCounters]:
+        with self._lock:
+            return dict(self._tx)
+
+    def rx_counters(self) -> dict[str, KeyCounters]:
+        with self._lock:
+            return dict(self._rx)
+
+    def rejections_by_reason(self) -> dict[RejectReason, int]:
+        with self._lock:
+            return dict(self._reasons)
+
+    def state_bytes_sent(self, sysid: int) -> int:
+        """Neighbour-state bytes this session sent for ``sysid`` (for neighbour_bytes_per_s)."""
+        with self._lock:
+            return self._tx.get(self.keys.state(sysid), KeyCounters()).bytes
+
+    def _reject(self, key: str, n: int, err: DecodeError) -> None:
+        with self._lock:
+            self._count_rx(key, n, rejected=True)
+            self._reasons[err.reason] += 1
+            first = key not in self._warned
+            self._warned.add(key)
+        (log.warning if first else log.debug)("rejected payload on %s: %s", key, err)
+
+    # ------------------------------------------------------------ neighbour state
+    def subscribe_states(self, sysids: Iterable[int] | None = None,
+                         on_state: Callable[[StateMsg], None] | None = None) -> None:
+        """Keep the latest state of each of ``sysids`` (None: every agent of the swarm).
+        ``on_state`` runs on a zenoh thread for each accepted (newer) message."""
+        s = self._require_session()
+        keys = [self.keys.all_states] if sysids is None else [self.keys.state(i) for i in sysids]
+        for k in keys:
+            self._decls.append(s.declare_subscriber(
+                k, lambda sample: self._on_sample(sample, _STATE_KINDS, self._states, on_state)))
+
+    def latest_state(self, sysid: int) -> StateMsg | None:
+        with self._lock:
+            return self._states.get(sysid)
+
+    def latest_states(self) -> dict[int, StateMsg]:
+        with self._lock:
+            return dict(self._states)
+
+    def forget(self, sysid: int) -> None:
+        """Drop what the tables hold of ``sysid`` (a restarted agent numbers from 0 again)."""
+        with self._lock:
+            self._states.pop(sysid, None)
+            self._telemetry.pop(sysid, None)
+
+    # ------------------------------------------------------------ telemetry
+    def subscribe_telemetry(self, on_telemetry: Callable[[Telemetry], None] | None = None) -> None:
+        s = self._require_session()
+        self._decls.append(s.declare_subscriber(
+            self.keys.all_telemetry,
+            lambda sample: self._on_sample(sample, _TELEM_KINDS, self._telemetry, on_telemetry)))
+
+    def latest_telemetry(self) -> dict[int, Telemetry]:
+        with self._lock:
+            return dict(self._telemetry)
+
+    def _on_sample(self, sample: zenoh.Sample, kinds, table: dict, callback) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        key = str(sample.key_expr)
+        buf = sample.payload.to_bytes()
+        parsed = parse_agent_key(self.keys, key)
+        if parsed is None:
+            self._reject(key, len(buf), DecodeError(RejectReason.SYSID_MISMATCH, "key has no sysid"))
+            return
+        try:
+            msg = decode(buf, kinds=kinds, sysid=parsed[0])
+        except DecodeError as e:
+            self._reject(key, len(buf), e)
+            return
+        with self._lock:
+            old = table.get(msg.sysid)
+            newer = old is None or msg.seq > old.seq
+            if newer:
+                table[msg.sysid] = msg
+            self._count_rx(key, len(buf), stale=not newer)
+        if newer and callback is not None:
+            callback(msg)
+
+    # ------------------------------------------------------------ liveliness
+    def watch_alive(self, on_change: Callable[[Role, int, bool], None] | None = None) -> None:
+        """Track the swarm's liveliness tokens (those already present too). A token that goes
+        away also clears that sysid's tables, so its next seq 0 is accepted."""
+        s = self._require_session()
+        self._decls.append(s.liveliness().declare_subscriber(
+            self.keys.all_alive, lambda sample: self._on_alive(sample, on_change), history=True))
+
+    def _on_alive(self, sample: zenoh.Sample, on_change) -> None:
+        parsed = parse_alive_key(self.keys, str(sample.key_expr))
+        if parsed is None:
+            log.debug("ignoring liveliness token %s", sample.key_expr)
+            return
+        up = sample.kind == zenoh.SampleKind.PUT
+        with self._lock:
+            (self._alive.add if up else self._alive.discard)(parsed)
+            if not up and parsed[0] in (Role.LEADER, Role.FOLLOWER):
+                self._states.pop(parsed[1], None)
+                self._telemetry.pop(parsed[1], None)
+        log.info("%s %d is %s", parsed[0].name.lower(), parsed[1], "alive" if up else "gone")
+        if on_change is not None:
+            on_change(parsed[0], parsed[1], up)
+
+    def alive(self) -> frozenset[tuple[Role, int]]:
+        """(role, id) of every token seen alive (needs ``watch_alive``)."""
+        with self._lock:
+            return frozenset(self._alive)
+
+    def query_alive(self, timeout_s: float = 1.0) -> frozenset[tuple[Role, int]]:
+        """Ask the network now (no subscription needed)."""
+        found = set()
+        for reply in self._require_session().liveliness().get(self.keys.all_alive, timeout=timeout_s):
+            if reply.ok is not None and (p := parse_alive_key(self.keys, str(reply.ok.key_expr))):
+                found.add(p)
+        return frozenset(found)
+
+    # ------------------------------------------------------------ commands
+    def serve_commands(self, handler: Callable[[Command], tuple[ReplyStatus, str]]) -> None:
+        """Answer every command with ``handler``'s (status, message). It runs on a zenoh
+        thread: validate and enqueue, do not fly there. Undecodable commands are refused."""
+        s = self._require_session()
+        self._decls.append(s.declare_queryable(self.keys.cmd, lambda q: self._on_query(q, handler)))
+
+    def _on_query(self, query: zenoh.Query, handler) -> None:
+        key = self.keys.cmd
+        buf = query.payload.to_bytes() if query.payload is not None else b""
+        code, in_reply_to = None, 0
+        try:
+            cmd = decode(buf, kinds=_CMD_KINDS)
+            code, in_reply_to = cmd.code, cmd.seq
+            with self._lock:
+                self._count_rx(key, len(buf))
+            try:
+                status, message = handler(cmd)
+            except Exception as e:  # a handler bug must still answer the viewer
+                log.exception("command handler failed on %s", cmd)
+                status, message = ReplyStatus.REFUSED, f"internal error: {e}"
+        except DecodeError as e:
+            self._reject(key, len(buf), e)
+            status, message = ReplyStatus.REFUSED, f"cannot decode command: {e}"
+        with self._lock:
+            seq, self._cmd_seq = self._cmd_seq, (self._cmd_seq + 1) & _U32
+        reply = encode_command_reply(CommandReply(status, code, in_reply_to, message[:512],
+                                                  sysid=self.node_id, seq=seq))
+        query.reply(key, reply)
+        self._count_tx(key, len(reply))
+
+    def send_command(self, cmd: Command, timeout_s: float = 2.0, t_sim_s: float = 0.0) -> CommandReply:
+        """Send ``cmd`` and wait for the service's reply; CommandTimeout if none comes."""
+        with self._lock:
+            seq, self._cmd_seq = self._cmd_seq, (self._cmd_seq + 1) & _U32
+        cmd = dataclasses.replace(cmd, sysid=self.node_id, seq=seq, t_sim_s=t_sim_s)
+        buf = encode_command(cmd)
+        key = self.keys.cmd
+        replies = self._require_session().get(key, payload=buf, timeout=timeout_s)
+        self._count_tx(key, len(buf))
+        for reply in replies:
+            if reply.ok is None:
+                continue
+            data = reply.ok.payload.to_bytes()
+            try:
+                ans = decode(data, kinds=_REPLY_KINDS)
+            except DecodeError as e:
+                self._reject(key, len(data), e)
+                continue
+            with self._lock:
+                self._count_rx(key, len(data))
+            if ans.in_reply_to == seq:
+                return ans
+        raise CommandTimeout(f"no reply to {cmd.code.name} on {key} within {timeout_s} s")
