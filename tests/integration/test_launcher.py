@@ -1,0 +1,254 @@
+"""The swarm launcher with real vehicle processes on loopback.
+
+Crash policy under test (documented in sitl/launcher.py): when a vehicle exits
+unexpectedly, ``mavswarm sitl`` reports it (sysid, exit code/signal), stops all the others
+and exits with ExitCode.VEHICLE_EXITED. Every test stops what it started, by PID.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import psutil
+import pytest
+
+from sitl.launcher import ExitCode, Swarm, SwarmConfig, VehicleExitedError
+from sitl.scenarios import grid_starts
+
+pytestmark = pytest.mark.integration
+
+READY_TIMEOUT_S = 90.0  # the machine is shared: generous, never a timing assertion
+REPO = Path(__file__).resolve().parents[2]
+
+
+def free_base_port(n: int) -> int:
+    """A base port whose base+1..base+n are all free UDP ports on 127.0.0.1 right now."""
+    for _ in range(200):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+            probe.bind(("127.0.0.1", 0))
+            base = probe.getsockname()[1] - 1
+        if base < 1024 or base + n > 65535:
+            continue
+        socks = []
+        try:
+            for k in range(1, n + 1):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + k))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError(f"no run of {n} free UDP ports found")
+
+
+def gone(pid: int) -> bool:
+    try:
+        return psutil.Process(pid).status() == psutil.STATUS_ZOMBIE
+    except psutil.NoSuchProcess:
+        return True
+
+
+def kill_tree(proc: subprocess.Popen, children: list[psutil.Process]) -> None:
+    """Last-resort cleanup for a test that failed half-way: SIGKILL by PID, then reap."""
+    for c in children:
+        try:
+            c.kill()
+        except psutil.NoSuchProcess:
+            pass
+    if proc.poll() is None:
+        proc.kill()
+    proc.wait(10)
+
+
+class SitlProcess:
+    """``mavswarm sitl`` as a subprocess; stdout read line by line with a deadline."""
+
+    def __init__(self, args: list[str], tmp_path: Path):
+        self.stderr_path = tmp_path / "sitl.stderr"
+        self._stderr = open(self.stderr_path, "wb")
+        self.proc = subprocess.Popen([sys.executable, "-m", "mavswarm", "sitl", *args],
+                                     cwd=REPO, stdout=subprocess.PIPE, stderr=self._stderr,
+                                     stdin=subprocess.DEVNULL)
+        self.lines: list[str] = []
+        self._buf = b""
+        self.children: list[psutil.Process] = []
+
+    def wait_line(self, prefix: str, timeout_s: float) -> str:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            for line in self.lines:
+                if line.startswith(prefix):
+                    return line
+            left = deadline - time.monotonic()
+            if left <= 0 or self.proc.poll() is not None and not self._read(0):
+                raise AssertionError(f"no {prefix!r} line; stdout={self.lines} "
+                                     f"stderr={self.stderr()[-2000:]}")
+            self._read(left)
+
+    def _read(self, timeout_s: float) -> bool:
+        r, _, _ = select.select([self.proc.stdout], [], [], timeout_s)
+        if not r:
+            return False
+        chunk = os.read(self.proc.stdout.fileno(), 65536)
+        self._buf += chunk
+        *done, self._buf = self._buf.split(b"\n")
+        self.lines += [d.decode() for d in done]
+        return bool(chunk)
+
+    def rest(self) -> list[str]:
+        while self._read(5.0):
+            pass
+        return self.lines
+
+    def stderr(self) -> str:
+        self._stderr.flush()
+        return self.stderr_path.read_text(errors="replace")
+
+    def close(self) -> None:
+        kill_tree(self.proc, self.children)
+        self.proc.stdout.close()
+        self._stderr.close()
+
+
+@pytest.fixture
+def sitl(tmp_path):
+    started: list[SitlProcess] = []
+
+    def launch(*args: str) -> SitlProcess:
+        p = SitlProcess(list(args), tmp_path)
+        started.append(p)
+        return p
+    try:
+        yield launch
+    finally:
+        for p in started:
+            p.close()
+
+
+def test_three_vehicles_come_up_and_all_stop():
+    base = free_base_port(3)
+    swarm = Swarm(SwarmConfig(starts=grid_starts(3, 2.0), base_port=base))
+    with swarm:
+        ready = swarm.wait_ready(READY_TIMEOUT_S)
+        assert set(ready) == {1, 2, 3}
+        pids = swarm.pids
+        assert all(not gone(pid) for pid in pids.values())
+        assert swarm.poll() == ()
+    assert all(gone(pid) for pid in pids.values())
+    # the ports are released again
+    assert free_base_port(3) and all(_bindable(base + k) for k in (1, 2, 3))
+
+
+def _bindable(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def wait_exit_without_reaping(pid: int, timeout_s: float) -> None:
+    """Block until ``pid`` exits (pidfd, so the launcher's Popen still reaps it)."""
+    fd = os.pidfd_open(pid)
+    try:
+        select.select([fd], [], [], timeout_s)
+    finally:
+        os.close(fd)
+
+
+def test_swarm_poll_reports_a_killed_vehicle_once():
+    swarm = Swarm(SwarmConfig(starts=grid_starts(2, 2.0), base_port=free_base_port(2)))
+    with swarm:
+        swarm.wait_ready(READY_TIMEOUT_S)
+        pids = swarm.pids
+        os.kill(pids[2], signal.SIGKILL)
+        wait_exit_without_reaping(pids[2], 30.0)
+        exits = swarm.poll()
+        assert [(e.sysid, e.pid, e.returncode) for e in exits] == [(2, pids[2], -signal.SIGKILL)]
+        assert "sysid=2" in exits[0].describe() and "SIGKILL" in exits[0].describe()
+        assert swarm.poll() == ()  # reported once
+        assert not gone(pids[1])  # the class reports; the policy belongs to its user
+    assert all(gone(pid) for pid in pids.values())
+
+
+def test_wait_ready_fails_at_once_when_a_vehicle_dies_before_its_heartbeat():
+    swarm = Swarm(SwarmConfig(starts=grid_starts(3, 2.0), base_port=free_base_port(3)))
+    with swarm:
+        pids = swarm.pids
+        os.kill(pids[3], signal.SIGKILL)
+        with pytest.raises(VehicleExitedError, match="sysid=3 .* killed by SIGKILL") as info:
+            swarm.wait_ready(READY_TIMEOUT_S)
+        assert [e.sysid for e in info.value.exits] == [3]
+    assert all(gone(pid) for pid in pids.values())
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_sitl_command_stops_all_children_on_signal(sitl, signum):
+    base = free_base_port(3)
+    p = sitl("--vehicles", "3", "--base-port", str(base), "--log-level", "WARNING")
+    p.wait_line("ALL READY", READY_TIMEOUT_S)
+    p.children = psutil.Process(p.proc.pid).children(recursive=True)
+    ready = sorted(int(line.split()[1].split("=")[1]) for line in p.lines if line.startswith("READY"))
+    assert ready == [1, 2, 3]
+    assert len(p.children) >= 3
+    p.proc.send_signal(signum)
+    assert p.proc.wait(60) == ExitCode.OK
+    assert any(line.startswith(f"STOPPING on {signal.Signals(signum).name}") for line in p.rest())
+    assert all(gone(c.pid) for c in p.children)
+
+
+def test_sitl_command_reports_a_crashed_vehicle_and_stops_the_rest(sitl):
+    base = free_base_port(3)
+    p = sitl("--scenario", "line", "--base-port", str(base), "--log-level", "WARNING")
+    p.wait_line("ALL READY", READY_TIMEOUT_S)
+    p.children = psutil.Process(p.proc.pid).children(recursive=True)
+    victim = next(c for c in p.children if "--sysid=2" in c.cmdline())
+    victim.kill()
+    assert p.proc.wait(60) == ExitCode.VEHICLE_EXITED
+    err = p.stderr()
+    assert "vehicle sysid=2" in err and "killed by SIGKILL" in err and "stopping the swarm" in err
+    assert all(gone(c.pid) for c in p.children)
+
+
+@pytest.mark.parametrize("content, match", [
+    ("[[vehicle]]\nsysid = 1\n", "missing key 'position'"),
+    ("[[vehicle]\n", "not valid TOML"),
+    ("[[vehicle]]\nsysid = 1\nposition = [0, 0, -3]\n", "below the ground"),
+])
+def test_sitl_command_rejects_bad_scenario_files(sitl, tmp_path, content, match):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(content)
+    p = sitl("--scenario", str(bad), "--base-port", str(free_base_port(3)))
+    assert p.proc.wait(60) == 2
+    p.children = []
+    err = p.stderr()
+    assert match in err and str(bad) in err and "Traceback" not in err
+    assert not any(line.startswith("STARTED") for line in p.rest())
+
+
+def test_sitl_command_rejects_missing_file_and_count_mismatch(sitl, tmp_path):
+    p = sitl("--scenario", str(tmp_path / "missing.toml"))
+    assert p.proc.wait(60) == 2 and "cannot read starts file" in p.stderr()
+    q = sitl("--scenario", "spiral", "--vehicles", "5")
+    assert q.proc.wait(60) == 2 and "defines 3 vehicles" in q.stderr()
+
+
+def test_sitl_command_refuses_a_busy_port(sitl):
+    base = free_base_port(2)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as squatter:
+        squatter.bind(("127.0.0.1", base + 2))
+        p = sitl("--vehicles", "2", "--base-port", str(base))
+        assert p.proc.wait(60) == ExitCode.PORT_IN_USE
+    assert f"{base + 2} (sysid 2)" in p.stderr()
+    assert not any(line.startswith("STARTED") for line in p.rest())
