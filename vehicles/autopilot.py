@@ -1,0 +1,606 @@
+"""The vehicle's onboard autopilot: arming, modes, failsafes and position hold, clock-free.
+
+A state machine that behaves the way a PX4 SITL user expects, driven from outside:
+``handle(t_s, command)`` for every command and setpoint (typed, decoded from MAVLink by
+``vehicles/mavlink_io.py``), ``gcs_heartbeat(t_s)`` when a ground station is heard, and
+``update(t_s, state, on_ground, rotor_rad_s)`` at every physics step, which returns the rotor
+command. Time only ever comes in as ``t_s`` (simulated seconds); there is no clock and no I/O.
+
+Modes (:class:`FlightMode`):
+
+- HOLD: hold the position and yaw where the mode was entered (position cascade -> eq. (21)
+  -> P4). Armed on the ground, HOLD idles the rotors at ``idle_omega_rad_s`` and waits: an
+  armed vehicle that is not told to take off keeps idling, it is never auto-disarmed.
+- TAKEOFF: climb to ``altitude_m`` above the position where the command came, then HOLD
+  there. LAND: descend at ``land_speed_m_s`` over the entry point; on touch-down idle, and
+  after ``land_disarm_delay_s`` on the ground disarm and fall back to HOLD.
+- OFFBOARD: an external controller flies. RotorSetpoint (the leader's P1) goes to the motors
+  as is (clipped to the limits) until the next one; AttitudeSetpoint (a follower's eq. (21)
+  output) is tracked by P4. Entering needs arming and a setpoint newer than
+  ``offboard_timeout_s`` (setpoints must stream first, as in PX4). Setpoints are applied only
+  in OFFBOARD; while armed in HOLD they are refused but remembered, so the switch can follow.
+
+Failsafes (:class:`Failsafe`): offboard setpoints older than ``offboard_timeout_s`` in OFFBOARD
+-> HOLD where the vehicle is; once a ground station has been heard, silence for longer than
+``gcs_timeout_s`` while flying -> LAND. A failsafe stays reported until a mode command or
+disarming clears it. STATUSTEXT-worthy events queue for :meth:`Autopilot.drain_events`.
+"""
+
+from __future__ import annotations
+
+import collections
+import enum
+import logging
+import math
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+from vehicles import frames
+from vehicles.attitude_mpc import AttitudeMpc, AttitudeMpcConfig, AttitudeMpcResult, AttitudeMpcStatus
+from vehicles.dynamics import KinematicView, gyro_omega
+from vehicles.params import QuadParams
+from vehicles.position_control import PositionController, PositionGains
+
+__all__ = [
+    "FlightMode", "LandedState", "Failsafe", "CommandResult", "Reply", "Severity",
+    "Arm", "SetMode", "Takeoff", "Land", "RotorSetpoint", "AttitudeSetpoint", "Command",
+    "AutopilotConfig", "Autopilot",
+]
+
+log = logging.getLogger(__name__)
+
+
+class FlightMode(enum.Enum):
+    HOLD = "hold"  # position hold (PX4 AUTO.LOITER / POSCTL with centred sticks)
+    TAKEOFF = "takeoff"
+    OFFBOARD = "offboard"
+    LAND = "land"
+
+
+class LandedState(enum.Enum):
+    ON_GROUND = "on_ground"
+    TAKING_OFF = "taking_off"
+    IN_AIR = "in_air"
+    LANDING = "landing"
+
+
+class Failsafe(enum.Enum):
+    NONE = "none"
+    OFFBOARD_LOST = "offboard_lost"
+    GCS_LOST = "gcs_lost"
+
+
+class CommandResult(enum.Enum):
+    ACCEPTED = "accepted"
+    DENIED = "denied"
+    FAILED = "failed"
+    UNSUPPORTED = "unsupported"
+
+
+class Severity(enum.IntEnum):
+    """MAV_SEVERITY values (common.xml), so events map 1:1 onto STATUSTEXT."""
+
+    EMERGENCY = 0
+    ALERT = 1
+    CRITICAL = 2
+    ERROR = 3
+    WARNING = 4
+    NOTICE = 5
+    INFO = 6
+    DEBUG = 7
+
+
+@dataclass(frozen=True, slots=True)
+class Reply:
+    result: CommandResult
+    reason: str = ""
+
+
+# --- typed commands (the MAVLink adapter decodes into these; they are validated in handle()) ---
+
+@dataclass(frozen=True, slots=True)
+class Arm:
+    arm: bool
+    force: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class SetMode:
+    mode: FlightMode
+
+
+@dataclass(frozen=True, slots=True)
+class Takeoff:
+    altitude_m: float | None = None  # above the current position; None: the configured one
+
+
+@dataclass(frozen=True, slots=True)
+class Land:
+    pass
+
+
+@dataclass(frozen=True, slots=True)
+class RotorSetpoint:
+    """Four rotor speeds in rad/s (rotor numbering of eq. (3)-(4)), applied as they are."""
+
+    omega_rad_s: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
+class AttitudeSetpoint:
+    """Attitude (body FLU -> world ENU, wxyz) and total thrust in N, tracked by P4."""
+
+    q_wxyz_enu_flu: np.ndarray
+    thrust_n: float
+
+
+Command = Arm | SetMode | Takeoff | Land | RotorSetpoint | AttitudeSetpoint
+
+
+@dataclass(frozen=True, slots=True)
+class AutopilotConfig:
+    """Timeouts, speeds and gains (SI). Flat numbers, so they can be MAVLink parameters.
+
+    Default gains are tuned for the paper's quad (Table 1) with the default P4 (50 Hz): a
+    2 m step settles in about 2.5 s without overshoot to speak of; the vertical climb is
+    bounded by U_tr's small upward margin (0.8 m/s^2, ERRATA.md item 7).
+    """
+
+    offboard_timeout_s: float = 0.5
+    gcs_timeout_s: float = 3.0
+    takeoff_altitude_m: float = 2.0
+    max_takeoff_altitude_m: float = 100.0
+    takeoff_done_tolerance_m: float = 0.1  # switch TAKEOFF -> HOLD this close to the target
+    land_speed_m_s: float = 0.7
+    land_disarm_delay_s: float = 1.0
+    idle_omega_rad_s: float = 100.0  # armed on the ground; 0 keeps the rotors still
+    max_speed_xy_m_s: float = 3.0
+    max_speed_up_m_s: float = 1.5
+    max_speed_down_m_s: float = 1.0
+    kp_xy: float = 0.9
+    kp_z: float = 1.5
+    kv_xy: float = 4.5
+    kv_z: float = 4.5
+    kd_xy: float = 1.0
+    kd_z: float = 0.0
+    max_tilt_rad: float = math.radians(45.0)  # attitude setpoints beyond this are refused
+    attitude_mpc: AttitudeMpcConfig = field(default_factory=AttitudeMpcConfig)
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            if f.name == "attitude_mpc":
+                continue
+            v = getattr(self, f.name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0.0:
+                raise ValueError(f"AutopilotConfig.{f.name} must be a finite number >= 0, got {v!r}")
+        for name in ("offboard_timeout_s", "gcs_timeout_s", "takeoff_altitude_m", "land_speed_m_s",
+                     "takeoff_done_tolerance_m"):
+            if getattr(self, name) <= 0.0:
+                raise ValueError(f"AutopilotConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        if self.takeoff_altitude_m > self.max_takeoff_altitude_m:
+            raise ValueError("AutopilotConfig.takeoff_altitude_m exceeds max_takeoff_altitude_m")
+        if self.land_speed_m_s > self.max_speed_down_m_s:
+            raise ValueError("AutopilotConfig.land_speed_m_s exceeds max_speed_down_m_s")
+        if not 0.0 < self.max_tilt_rad < math.pi / 2:
+            raise ValueError(f"AutopilotConfig.max_tilt_rad must be in (0, pi/2), got {self.max_tilt_rad!r}")
+        if not isinstance(self.attitude_mpc, AttitudeMpcConfig):
+            raise ValueError("AutopilotConfig.attitude_mpc must be an AttitudeMpcConfig")
+
+    def gains(self) -> PositionGains:
+        return PositionGains(self.kp_xy, self.kp_z, self.kv_xy, self.kv_z, self.kd_xy, self.kd_z,
+                             self.max_speed_xy_m_s, self.max_speed_up_m_s, self.max_speed_down_m_s)
+
+
+
+_LANDED_AFTER_S = 0.5  # on the ground this long outside LAND -> ON_GROUND (idle in HOLD)
+_REJECT_EVENT_PERIOD_S = 1.0  # at most one STATUSTEXT per rejection reason per this long
+_MAX_EVENTS = 200  # undrained events beyond this are dropped (oldest first)
+
+
+class Autopilot:
+    """One vehicle's onboard autopilot. See the module docstring for the behaviour."""
+
+    def __init__(self, params: QuadParams, config: AutopilotConfig = AutopilotConfig()) -> None:
+        if not isinstance(params, QuadParams) or not isinstance(config, AutopilotConfig):
+            raise ValueError("Autopilot needs a QuadParams and an AutopilotConfig")
+        self.params = params
+        self.config = config
+        self._position = PositionController(params, config.gains())
+        self._mpc = AttitudeMpc(params, config.attitude_mpc)
+        self._sample_s = config.attitude_mpc.sample_s
+        self._armed = False
+        self._mode = FlightMode.HOLD
+        self._landed = LandedState.ON_GROUND
+        self._failsafe = Failsafe.NONE
+        self.home_enu_m = np.zeros(3)
+        self._home_set = False
+        self.hold_target_enu_m: np.ndarray | None = None
+        self._hold_yaw_rad = 0.0
+        self._takeoff_target_enu_m: np.ndarray | None = None
+        self._land_xy_enu_m: np.ndarray | None = None
+        self.last_attitude_result: AttitudeMpcResult | None = None
+        self._events: collections.deque[tuple[int, str]] = collections.deque(maxlen=_MAX_EVENTS)
+        self._reject_last_t: dict[str, float] = {}
+        # last known physics (commands are judged against it)
+        self._state: KinematicView | None = None
+        self._on_ground = True
+        self._ground_since_t: float | None = None
+        # offboard
+        self._setpoint: RotorSetpoint | AttitudeSetpoint | None = None
+        self._setpoint_t: float | None = None
+        # ground station
+        self._gcs_t: float | None = None
+        self._gcs_lost_latched = False
+        # P4 schedule: its rotor output is held between samples
+        self._next_solve_t: float | None = None
+        self._held_omega = np.zeros(4)
+
+    # ---- read-only state ----
+    @property
+    def armed(self) -> bool:
+        return self._armed
+
+    @property
+    def mode(self) -> FlightMode:
+        return self._mode
+
+    @property
+    def landed_state(self) -> LandedState:
+        return self._landed
+
+    @property
+    def failsafe(self) -> Failsafe:
+        return self._failsafe
+
+    def drain_events(self) -> list[tuple[int, str]]:
+        """(MAV_SEVERITY as int, text) since the last call: mode changes, failsafes, rejections."""
+        out = list(self._events)
+        self._events.clear()
+        return out
+
+    # ---- inputs ----
+    def gcs_heartbeat(self, t_s: float) -> None:
+        _check_time(t_s)
+        if self._gcs_lost_latched:
+            self._event(Severity.INFO, "GCS connection regained")
+            self._gcs_lost_latched = False
+        self._gcs_t = t_s
+
+    def handle(self, t_s: float, command: object) -> Reply:
+        """Act on one command or setpoint; the reply says whether it was taken and why not."""
+        _check_time(t_s)
+        if isinstance(command, (RotorSetpoint, AttitudeSetpoint)):
+            return self._handle_setpoint(t_s, command)
+        if isinstance(command, Arm):
+            return self._handle_arm(t_s, command)
+        if isinstance(command, SetMode):
+            return self._handle_set_mode(t_s, command.mode)
+        if isinstance(command, Takeoff):
+            return self._handle_takeoff(t_s, command.altitude_m)
+        if isinstance(command, Land):
+            return self._handle_set_mode(t_s, FlightMode.LAND)
+        return self._deny(t_s, f"unsupported command {type(command).__name__}", CommandResult.UNSUPPORTED)
+
+    def update(self, t_s: float, state: KinematicView, on_ground: bool, rotor_rad_s: np.ndarray) -> np.ndarray:
+        """One physics step: run failsafes and the active mode; returns the 4 rotor speeds (rad/s)."""
+        _check_time(t_s)
+        self._state = state
+        self._on_ground = bool(on_ground)
+        if not self._home_set:
+            self.home_enu_m = np.array(state.p_enu_m, dtype=float)
+            self._home_set = True
+        if self._on_ground:
+            if self._ground_since_t is None:
+                self._ground_since_t = t_s
+        else:
+            self._ground_since_t = None
+        if not self._armed:
+            self._landed = LandedState.ON_GROUND if self._on_ground else LandedState.IN_AIR
+            return np.zeros(4)
+        self._check_failsafes(t_s)
+        if self._mode is FlightMode.OFFBOARD:
+            return self._run_offboard(t_s, state, rotor_rad_s)
+        if self._mode is FlightMode.TAKEOFF:
+            return self._run_takeoff(t_s, state, rotor_rad_s)
+        if self._mode is FlightMode.LAND:
+            return self._run_land(t_s, state, rotor_rad_s)
+        return self._run_hold(t_s, state, rotor_rad_s)
+
+    # ---- commands ----
+    def _handle_arm(self, t_s: float, cmd: Arm) -> Reply:
+        if cmd.arm:
+            if self._armed:
+                return Reply(CommandResult.ACCEPTED, "already armed")
+            if not self._on_ground and not cmd.force:
+                return self._deny(t_s, "arming denied: not on the ground (use force)")
+            self._armed = True
+            self._failsafe = Failsafe.NONE
+            self._mpc.reset()
+            self._next_solve_t = None
+            if self._state is not None:
+                self.home_enu_m = np.array(self._state.p_enu_m, dtype=float)
+                self._home_set = True
+            self._mode = FlightMode.HOLD
+            if self._on_ground:
+                self._landed = LandedState.ON_GROUND
+            else:
+                self._landed = LandedState.IN_AIR
+                self._set_hold_here()
+            self._event(Severity.INFO, "Armed" + (" (forced)" if cmd.force else ""))
+            return Reply(CommandResult.ACCEPTED)
+        if not self._armed:
+            return Reply(CommandResult.ACCEPTED, "already disarmed")
+        grounded = self._on_ground or self._landed is LandedState.ON_GROUND
+        if not grounded and not cmd.force:
+            return self._deny(t_s, "disarming denied: in the air (use force)")
+        self._disarm("Disarmed" + (" (forced)" if cmd.force else ""))
+        return Reply(CommandResult.ACCEPTED)
+
+    def _handle_takeoff(self, t_s: float, altitude_m: float | None) -> Reply:
+        alt = self.config.takeoff_altitude_m if altitude_m is None else altitude_m
+        if isinstance(alt, bool) or not isinstance(alt, (int, float)) or not math.isfinite(alt) \
+                or not 0.0 < alt <= self.config.max_takeoff_altitude_m:
+            return self._deny(t_s, f"takeoff denied: altitude {alt!r} m not in "
+                                   f"(0, {self.config.max_takeoff_altitude_m:g}]")
+        if not self._armed:
+            return self._deny(t_s, "takeoff denied: disarmed")
+        if self._landed is not LandedState.ON_GROUND:
+            return self._deny(t_s, "takeoff denied: already in the air")
+        p, yaw = self._here()
+        self._takeoff_target_enu_m = p + np.array([0.0, 0.0, float(alt)])
+        self._hold_yaw_rad = yaw
+        self._enter(FlightMode.TAKEOFF, f"Takeoff to {alt:g} m")
+        self._landed = LandedState.TAKING_OFF
+        return Reply(CommandResult.ACCEPTED)
+
+    def _handle_set_mode(self, t_s: float, mode: FlightMode) -> Reply:
+        if not isinstance(mode, FlightMode):
+            return self._deny(t_s, f"unknown mode {mode!r}", CommandResult.UNSUPPORTED)
+        if mode is FlightMode.TAKEOFF:
+            return self._handle_takeoff(t_s, None)
+        if mode is self._mode and mode is not FlightMode.HOLD:
+            return Reply(CommandResult.ACCEPTED, f"already in {mode.name}")
+        if mode is FlightMode.OFFBOARD:
+            if not self._armed:
+                return self._deny(t_s, "OFFBOARD denied: disarmed")
+            if not self._setpoint_recent(t_s):
+                return self._deny(t_s, "OFFBOARD denied: no setpoint in the last "
+                                       f"{self.config.offboard_timeout_s:g} s (stream setpoints first)")
+            self._enter(FlightMode.OFFBOARD, "OFFBOARD")
+            return Reply(CommandResult.ACCEPTED)
+        if mode is FlightMode.LAND:
+            if not self._armed:
+                return self._deny(t_s, "LAND denied: disarmed")
+            self._start_land("Landing")
+            return Reply(CommandResult.ACCEPTED)
+        self._set_hold_here()
+        self._enter(FlightMode.HOLD, "HOLD")
+        return Reply(CommandResult.ACCEPTED)
+
+    def _handle_setpoint(self, t_s: float, sp: RotorSetpoint | AttitudeSetpoint) -> Reply:
+        problem = self._setpoint_problem(sp)
+        if problem:
+            return self._deny(t_s, f"setpoint rejected: {problem}", severity=Severity.ERROR,
+                              key="invalid setpoint")
+        if not self._armed:
+            return self._deny(t_s, "setpoint rejected: disarmed")
+        if self._mode is FlightMode.OFFBOARD:
+            if type(sp) is not type(self._setpoint):
+                self._next_solve_t = None  # the next update solves P4 at once
+            self._setpoint, self._setpoint_t = sp, t_s
+            return Reply(CommandResult.ACCEPTED)
+        if self._mode is FlightMode.HOLD:
+            self._setpoint, self._setpoint_t = sp, t_s  # remembered so OFFBOARD can be entered
+            return Reply(CommandResult.DENIED, "not in OFFBOARD: not applied (remembered for the switch)")
+        return self._deny(t_s, f"setpoint rejected: not in OFFBOARD (mode {self._mode.name})")
+
+    def _setpoint_problem(self, sp: RotorSetpoint | AttitudeSetpoint) -> str:
+        p = self.params
+        if isinstance(sp, RotorSetpoint):
+            w = _float_array(sp.omega_rad_s)
+            if w is None or w.shape != (4,):
+                return "rotor speeds must be 4 numbers"
+            if not np.all(np.isfinite(w)):
+                return "non-finite rotor speed"
+            if np.any(w < -1e-9) or np.any(w > p.omega_max_rad_s * (1.0 + 1e-9)):
+                return f"rotor speed outside [0, {p.omega_max_rad_s:g}] rad/s"
+            return ""
+        q = _float_array(sp.q_wxyz_enu_flu)
+        if q is None or q.shape != (4,):
+            return "attitude quaternion must be 4 numbers"
+        f = sp.thrust_n
+        if not np.all(np.isfinite(q)) or isinstance(f, bool) or not isinstance(f, (int, float, np.floating)) \
+                or not math.isfinite(f):
+            return "non-finite attitude or thrust"
+        if abs(float(np.linalg.norm(q)) - 1.0) > 0.05:
+            return "attitude quaternion is not a unit quaternion"
+        if not 0.0 <= f <= p.thrust_max_n * (1.0 + 1e-9):
+            return f"thrust {f:g} N outside [0, {p.thrust_max_n:.2f}] N"
+        r = frames.quat_to_matrix(frames.quat_normalize(q))
+        tilt = math.acos(max(-1.0, min(1.0, float(r[2, 2]))))
+        if tilt > self.config.max_tilt_rad:
+            return f"tilt {math.degrees(tilt):.0f} deg beyond {math.degrees(self.config.max_tilt_rad):.0f} deg"
+        return ""
+
+    # ---- modes ----
+    def _run_hold(self, t_s: float, s: KinematicView, rotor: np.ndarray) -> np.ndarray:
+        if self._landed is LandedState.ON_GROUND:
+            if not self._on_ground:
+                self._landed = LandedState.IN_AIR  # e.g. forced arm in the air
+                self._set_hold_here()
+            else:
+                return self._idle()
+        elif self._ground_for(t_s) >= _LANDED_AFTER_S:
+            self._landed = LandedState.ON_GROUND
+            return self._idle()
+        if self.hold_target_enu_m is None:
+            self._set_hold_here()
+        return self._fly_to(t_s, s, rotor, self.hold_target_enu_m, None)
+
+    def _run_takeoff(self, t_s: float, s: KinematicView, rotor: np.ndarray) -> np.ndarray:
+        target = self._takeoff_target_enu_m
+        if s.p_enu_m[2] >= target[2] - self.config.takeoff_done_tolerance_m:
+            self.hold_target_enu_m = target.copy()
+            self._landed = LandedState.IN_AIR
+            self._enter(FlightMode.HOLD, "Takeoff complete: HOLD", keep_p4=True)
+        return self._fly_to(t_s, s, rotor, target, None)
+
+    def _run_land(self, t_s: float, s: KinematicView, rotor: np.ndarray) -> np.ndarray:
+        if self._on_ground:
+            if self._landed is not LandedState.ON_GROUND:
+                self._landed = LandedState.ON_GROUND
+                self._event(Severity.INFO, "Touch-down")
+            if self._ground_for(t_s) >= self.config.land_disarm_delay_s:
+                self._disarm("Landing complete: disarmed")
+                return np.zeros(4)
+            return self._idle()
+        self._landed = LandedState.LANDING
+        target = np.array([self._land_xy_enu_m[0], self._land_xy_enu_m[1], s.p_enu_m[2]])
+        return self._fly_to(t_s, s, rotor, target, -self.config.land_speed_m_s)
+
+    def _run_offboard(self, t_s: float, s: KinematicView, rotor: np.ndarray) -> np.ndarray:
+        if self._landed is LandedState.ON_GROUND and not self._on_ground:
+            self._landed = LandedState.IN_AIR
+        elif self._landed is not LandedState.ON_GROUND and self._ground_for(t_s) >= _LANDED_AFTER_S:
+            self._landed = LandedState.ON_GROUND
+        sp = self._setpoint
+        if isinstance(sp, RotorSetpoint):
+            return np.clip(np.asarray(sp.omega_rad_s, dtype=float),
+                           self.params.omega_min_rad_s, self.params.omega_max_rad_s)
+        if self._due(t_s):
+            euler_ref = np.array(frames.quat_to_euler(frames.quat_normalize(sp.q_wxyz_enu_flu)))
+            self._solve(s, rotor, euler_ref, float(sp.thrust_n))
+        return self._held_omega.copy()
+
+    # ---- helpers ----
+    def _fly_to(self, t_s: float, s: KinematicView, rotor: np.ndarray, target: np.ndarray,
+                vz_sp_m_s: float | None) -> np.ndarray:
+        if self._due(t_s):
+            cmd = self._position.command(s.p_enu_m, s.v_enu_m_s, s.euler_rad, rotor, target,
+                                         self._hold_yaw_rad, vz_sp_m_s)
+            self._solve(s, rotor, cmd.euler_ref_rad, cmd.thrust_n)
+        return self._held_omega.copy()
+
+    def _solve(self, s: KinematicView, rotor: np.ndarray, euler_ref: np.ndarray, thrust_n: float) -> None:
+        eul = s.euler_rad
+        if s.rotor_rad_s is None:  # the paper model: its rates already are Euler-angle rates
+            rates = np.asarray(s.w_flu_rad_s, dtype=float)
+        else:  # the rigid body reports body rates
+            rates = frames.body_rates_to_euler_rates(float(eul[0]), float(eul[1]), s.w_flu_rad_s)
+        euler_ref = np.array(euler_ref, dtype=float)
+        euler_ref[2] = float(eul[2]) + frames.wrap_pi(euler_ref[2] - float(eul[2]))
+        res = self._mpc.solve(eul, rates, euler_ref, thrust_n, float(gyro_omega(rotor)))
+        if res.status is AttitudeMpcStatus.FAILED and (
+                self.last_attitude_result is None or self.last_attitude_result.status is not AttitudeMpcStatus.FAILED):
+            fb = getattr(res.fallback, "value", res.fallback)
+            self._event(Severity.WARNING, f"Attitude MPC failed, fallback {fb}")
+        self.last_attitude_result = res
+        self._held_omega = np.asarray(res.omega_cmd_rad_s, dtype=float).copy()
+
+    def _due(self, t_s: float) -> bool:
+        """Whether P4 samples now; its output is held between samples (zero-order hold)."""
+        if self._next_solve_t is not None and t_s < self._next_solve_t - 1e-6:
+            return False
+        self._next_solve_t = t_s + self._sample_s
+        return True
+
+    def _check_failsafes(self, t_s: float) -> None:
+        if self._mode is FlightMode.OFFBOARD and not self._setpoint_recent(t_s):
+            self._set_hold_here()
+            self._enter(FlightMode.HOLD, f"Failsafe: offboard setpoints lost for more than "
+                                         f"{self.config.offboard_timeout_s:g} s: HOLD",
+                        severity=Severity.CRITICAL, failsafe=Failsafe.OFFBOARD_LOST)
+        flying = self._landed is not LandedState.ON_GROUND
+        if (self._gcs_t is not None and not self._gcs_lost_latched and flying
+                and t_s - self._gcs_t > self.config.gcs_timeout_s):
+            self._gcs_lost_latched = True
+            msg = f"Failsafe: no GCS heartbeat for {self.config.gcs_timeout_s:g} s: LAND"
+            if self._mode is FlightMode.LAND:
+                self._failsafe = Failsafe.GCS_LOST
+                self._event(Severity.CRITICAL, msg)
+            else:
+                self._start_land(msg, severity=Severity.CRITICAL, failsafe=Failsafe.GCS_LOST)
+
+    def _start_land(self, text: str, severity: Severity = Severity.INFO,
+                    failsafe: Failsafe = Failsafe.NONE) -> None:
+        p, yaw = self._here()
+        self._land_xy_enu_m = p[:2].copy()
+        self._hold_yaw_rad = yaw
+        self._enter(FlightMode.LAND, text, severity=severity, failsafe=failsafe)
+        if self._landed is not LandedState.ON_GROUND:
+            self._landed = LandedState.LANDING
+
+    def _enter(self, mode: FlightMode, text: str, *, severity: Severity = Severity.INFO,
+               failsafe: Failsafe = Failsafe.NONE, keep_p4: bool = False) -> None:
+        if not keep_p4:
+            self._mpc.reset()
+            self._next_solve_t = None
+        if mode is not FlightMode.OFFBOARD and self._mode is FlightMode.OFFBOARD:
+            self._setpoint = None  # a new OFFBOARD needs a fresh stream
+            self._setpoint_t = None
+        self._mode = mode
+        self._failsafe = failsafe
+        self._event(severity, text)
+
+    def _disarm(self, text: str) -> None:
+        self._armed = False
+        self._mode = FlightMode.HOLD
+        self._failsafe = Failsafe.NONE
+        self._setpoint = self._setpoint_t = None
+        self._takeoff_target_enu_m = None
+        self.hold_target_enu_m = None
+        self._held_omega = np.zeros(4)
+        self._mpc.reset()
+        self._next_solve_t = None
+        self._landed = LandedState.ON_GROUND if self._on_ground else LandedState.IN_AIR
+        self._event(Severity.INFO, text)
+
+    def _set_hold_here(self) -> None:
+        p, yaw = self._here()
+        self.hold_target_enu_m = p
+        self._hold_yaw_rad = yaw
+
+    def _here(self) -> tuple[np.ndarray, float]:
+        if self._state is None:
+            return self.home_enu_m.copy(), 0.0
+        return np.array(self._state.p_enu_m, dtype=float), float(self._state.euler_rad[2])
+
+    def _idle(self) -> np.ndarray:
+        self._next_solve_t = None
+        return np.full(4, min(max(self.config.idle_omega_rad_s, self.params.omega_min_rad_s),
+                              self.params.omega_max_rad_s))
+
+    def _ground_for(self, t_s: float) -> float:
+        return 0.0 if self._ground_since_t is None else t_s - self._ground_since_t
+
+    def _setpoint_recent(self, t_s: float) -> bool:
+        return self._setpoint_t is not None and t_s - self._setpoint_t <= self.config.offboard_timeout_s
+
+    def _event(self, severity: Severity, text: str) -> None:
+        log.info("%s: %s", severity.name, text)
+        self._events.append((int(severity), text))
+
+    def _deny(self, t_s: float, reason: str, result: CommandResult = CommandResult.DENIED,
+              severity: Severity = Severity.WARNING, key: str | None = None) -> Reply:
+        """A refusal: the reply carries the reason; STATUSTEXT at most once a second per kind."""
+        key = reason if key is None else key
+        last = self._reject_last_t.get(key)
+        if last is None or not 0.0 <= t_s - last < _REJECT_EVENT_PERIOD_S:
+            if len(self._reject_last_t) > 64:
+                self._reject_last_t.clear()
+            self._reject_last_t[key] = t_s
+            self._event(severity, reason)
+        return Reply(result, reason)
+
+
+def _check_time(t_s: float) -> None:
+    if isinstance(t_s, bool) or not isinstance(t_s, (int, float, np.floating)) or not math.isfinite(t_s):
+        raise ValueError(f"t_s must be a finite number of seconds, got {t_s!r}")
+
+
+def _float_array(v: object) -> np.ndarray | None:
+    try:
+        return np.asarray(v, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        return None
