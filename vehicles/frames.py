@@ -29,6 +29,7 @@ __all__ = [
     "quat_enu_flu_to_ned_frd", "quat_ned_frd_to_enu_flu",
     "euler_enu_to_ned", "euler_ned_to_enu", "yaw_enu_to_ned", "yaw_ned_to_enu",
     "wrap_pi", "local_ned_to_geodetic", "geodetic_to_local_ned", "EARTH_RADIUS_M",
+    "body_rates_to_euler_rates", "euler_rates_to_body_rates",
 ]
 
 # x_ned = T_NED_ENU @ x_enu (its own inverse).
@@ -208,3 +209,33 @@ def geodetic_to_local_ned(lat_deg: float, lon_deg: float, alt_m: float, home_lat
     north = k * (math.cos(lat0) * math.sin(lat) - math.sin(lat0) * math.cos(lat) * math.cos(lon - lon0))
     east = k * math.cos(lat) * math.sin(lon - lon0)
     return np.array([north * EARTH_RADIUS_M, east * EARTH_RADIUS_M, home_alt_m - alt_m])
+
+
+def body_rates_to_euler_rates(roll_rad: float, pitch_rad: float, w_body: Sequence[float]) -> np.ndarray:
+    """ZYX Euler-angle rates (droll, dpitch, dyaw) from body rates (FLU with ENU, or FRD with NED).
+
+    d(euler)/dt = W(roll, pitch) w with W = [[1, sr tp, cr tp], [0, cr, -sr], [0, sr/cp, cr/cp]];
+    singular at pitch = +-pi/2 (raises there). The paper's model treats the two as equal,
+    which holds only near level flight; the rigid-body plant reports body rates.
+    """
+    cr, sr = math.cos(roll_rad), math.sin(roll_rad)
+    cp, sp = math.cos(pitch_rad), math.sin(pitch_rad)
+    if abs(cp) < 1e-9:
+        raise ValueError(f"Euler rates undefined at pitch = {pitch_rad!r} rad (gimbal lock)")
+    wx, wy, wz = (float(c) for c in w_body)
+    return np.array([
+        wx + (sr * wy + cr * wz) * sp / cp,
+        cr * wy - sr * wz,
+        (sr * wy + cr * wz) / cp,
+    ])
+
+
+def euler_rates_to_body_rates(roll_rad: float, pitch_rad: float, euler_rates: Sequence[float]) -> np.ndarray:
+    """Body rates from ZYX Euler-angle rates: w = W^-1 d(euler)/dt (inverse of the above).
+
+    W^-1 = [[1, 0, -sp], [0, cr, sr cp], [0, -sr, cr cp]]; defined at every attitude.
+    """
+    cr, sr = math.cos(roll_rad), math.sin(roll_rad)
+    cp, sp = math.cos(pitch_rad), math.sin(pitch_rad)
+    dr, dp, dy = (float(c) for c in euler_rates)
+    return np.array([dr - sp * dy, cr * dp + sr * cp * dy, -sr * dp + cr * cp * dy])

@@ -1,0 +1,316 @@
+"""The follower's lower-layer attitude MPC (the paper's Problem P4), run onboard each vehicle.
+
+Model (eq. (22)-(23), ERRATA item 3). State ``x = [euler (3), euler rates (3)]``, input the
+body torques ``tau`` (3) per stage; explicit Euler with the sample ``Tbar``::
+
+    x+ = [[I, Tbar I], [0, Abar22]] x + [[0], [Tbar B]] tau,     B = diag(1/Ix, 1/Iy, 1/Iz)
+    Abar22 = I + Tbar (A22(rates) + G(Omega))
+
+A22 is eq. (8)/(23) with the paper's 1/2 factors (A22 @ rates reproduces the bilinear
+terms exactly), scheduled on the measured rates and held over the horizon (LPV). The
+gyroscopic term of B21 (``-Jr/Ix`` per errata 3, ``+Jr/Iy``) multiplies the known net
+rotor speed Omega of the last applied rotor speeds, so it too is a scheduled entry of
+Abar22, not a decision variable. F does not enter (22): its optimum is F_r, so the
+thrust is given and only the torques are decided.
+
+Input set U_ro: with F = F_r the squared rotor speeds ``Omega^2 = M^-1 [F_r, tau]`` are
+affine in tau, so ``omega_min <= Omega_i <= omega_max`` is four exact linear inequalities
+per stage (rows scaled by ``omega_max^2 - omega_min^2``). F_r is first clipped so that
+zero torque leaves every rotor at least ``thrust_headroom`` of that range from its limits;
+the QP is then always feasible (tau = 0 is admissible) and the clip is reported.
+
+Cost (24): ``Q`` on (angle - reference) at stages 1..N-1 (stage 0 is fixed), ``P`` at stage
+N, ``R`` on the torques (u_r's torque part is zero); the yaw error is wrapped to [-pi, pi).
+An optional rate weight (not in the paper, zero in its preset) damps the prediction.
+
+Solver. One osqp problem built in the constructor over ``z = [x_1..x_N, tau_0..tau_N-1]``;
+each solve updates ``q`` (reference), ``l``/``u`` (initial state, thrust) and ``Ax`` (the
+six scheduled entries of each Abar22 block, written through a precomputed index map into
+a copy of the constant data), and osqp warm-starts from its previous solution.
+
+Settings (measured with the closed loops of tests/unit/test_attitude_mpc.py, physics at
+250 Hz, torque held between samples, 10 deg roll and pitch steps):
+
+- The paper's preset (Tbar = 0.1 s, Nbar = 3, Q = P = I, R = I) is NOT usable on either
+  plant. With explicit Euler and Nbar = 3, tau_0 reaches the angle only at stage 2 and
+  the whole horizon is 0.3 s, while the held torque acts for 0.1 s on a plant whose
+  torque-to-angle response is a double integrator: the loop overshoots and oscillates
+  (see the module's ``__main__``-free measurements in the report / tests).
+- The default (``AttitudeMpcConfig()``) samples at 20 ms (5 physics steps, 50 Hz) with a
+  0.4 s horizon (N = 20), Q = P = I on angles, a small rate weight, and R = 5 on torques
+  (torques are ~0.1 N m, angles ~0.1 rad, so R = I would be almost free). A 20 ms sample
+  leaves the 30 ms rotor lag of the rigid-body plant as the main unmodelled delay; the
+  rate weight gives the damping that lag would otherwise eat.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from vehicles.dynamics import mixer_matrix, rotor_speeds_from_wrench
+from vehicles.params import QuadParams
+
+__all__ = ["AttitudeMpcConfig", "AttitudeMpcStatus", "AttitudeMpcFallback", "AttitudeMpcResult",
+           "AttitudeMpc", "PHYSICS_QUANTUM_S"]
+
+log = logging.getLogger(__name__)
+
+PHYSICS_QUANTUM_S = 0.004
+"""The MPC sample must be a whole number of these (250 Hz physics steps)."""
+
+Vec3 = tuple[float, float, float]
+
+
+def _check_vec3(name: str, v: Vec3, *, nonneg: bool = True) -> None:
+    if len(v) != 3 or not all(isinstance(c, (int, float)) and math.isfinite(c) for c in v):
+        raise ValueError(f"AttitudeMpcConfig.{name} must be 3 finite numbers, got {v!r}")
+    if nonneg and min(v) < 0.0:
+        raise ValueError(f"AttitudeMpcConfig.{name} must be >= 0, got {v!r}")
+
+
+@dataclass(frozen=True, slots=True)
+class AttitudeMpcConfig:
+    """Settings of P4. Weights are diagonals. Defaults: the tuned preset (module docstring)."""
+
+    sample_s: float = 0.04  # Tbar
+    horizon: int = 10  # Nbar
+    q_angle: Vec3 = (1.0, 1.0, 1.0)  # Q_ro
+    p_angle: Vec3 = (1.0, 1.0, 1.0)  # P_ro (terminal)
+    r_torque: Vec3 = (1.0, 1.0, 1.0)  # R_ro on (tau_x, tau_y, tau_z), 1/(N m)^2
+    q_rate: Vec3 = (0.01, 0.01, 0.05)  # not in the paper: weight on predicted Euler rates
+    thrust_headroom: float = 0.03  # fraction of the Omega^2 range kept free for torques
+    schedule_tol: float = 1e-6  # re-factor only when an Abar22 entry moves by more than this
+    eps_abs: float = 1e-4
+    eps_rel: float = 1e-4
+    max_iter: int = 500
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.sample_s) and self.sample_s > 0.0):
+            raise ValueError(f"AttitudeMpcConfig.sample_s must be > 0, got {self.sample_s!r}")
+        steps = self.sample_s / PHYSICS_QUANTUM_S
+        if abs(steps - round(steps)) > 1e-9 * max(1.0, steps):
+            raise ValueError(f"AttitudeMpcConfig.sample_s = {self.sample_s} s is not a whole number "
+                             f"of {PHYSICS_QUANTUM_S * 1e3:g} ms physics steps")
+        if not (isinstance(self.horizon, int) and self.horizon >= 1):
+            raise ValueError(f"AttitudeMpcConfig.horizon must be an int >= 1, got {self.horizon!r}")
+        for name in ("q_angle", "p_angle", "q_rate"):
+            _check_vec3(name, getattr(self, name))
+        _check_vec3("r_torque", self.r_torque)
+        if min(self.r_torque) <= 0.0:
+            raise ValueError(f"AttitudeMpcConfig.r_torque must be > 0, got {self.r_torque!r}")
+        if not 0.0 < self.thrust_headroom < 0.5:
+            raise ValueError(f"AttitudeMpcConfig.thrust_headroom must be in (0, 0.5), got {self.thrust_headroom!r}")
+        if not (math.isfinite(self.schedule_tol) and self.schedule_tol >= 0.0):
+            raise ValueError(f"AttitudeMpcConfig.schedule_tol must be >= 0, got {self.schedule_tol!r}")
+        if not (self.eps_abs > 0.0 and self.eps_rel >= 0.0):
+            raise ValueError("AttitudeMpcConfig: eps_abs must be > 0 and eps_rel >= 0")
+        if not (isinstance(self.max_iter, int) and self.max_iter >= 1):
+            raise ValueError(f"AttitudeMpcConfig.max_iter must be an int >= 1, got {self.max_iter!r}")
+
+    @classmethod
+    def paper(cls) -> "AttitudeMpcConfig":
+        """Example One's settings: Tbar = 0.1 s, Nbar = 3, Q = P = I3, R = I (no rate weight)."""
+        return cls(sample_s=0.1, horizon=3, q_angle=(1.0, 1.0, 1.0), p_angle=(1.0, 1.0, 1.0),
+                   r_torque=(1.0, 1.0, 1.0), q_rate=(0.0, 0.0, 0.0), schedule_tol=0.0)
+
+    def hold_steps(self, physics_dt_s: float = PHYSICS_QUANTUM_S) -> int:
+        """How many physics steps of ``physics_dt_s`` one MPC sample holds its output."""
+        n = self.sample_s / physics_dt_s
+        if not (physics_dt_s > 0.0 and abs(n - round(n)) < 1e-9 * max(1.0, n) and round(n) >= 1):
+            raise ValueError(f"sample_s = {self.sample_s} s is not a whole number of {physics_dt_s} s steps")
+        return int(round(n))
+
+
+class AttitudeMpcStatus(enum.Enum):
+    SOLVED = "solved"
+    INACCURATE = "inaccurate"  # osqp's solved-inaccurate: the solution is used
+    FAILED = "failed"  # anything else: a fallback is applied
+
+
+class AttitudeMpcFallback(str, enum.Enum):
+    """What was applied instead of a failed solve (a str, so it compares with names)."""
+
+    SHIFTED_PLAN = "shifted-plan"  # the next stage of the last solved plan
+    ZERO_TORQUE = "zero-torque"  # no usable plan left: level torque, thrust F_r
+
+
+@dataclass(frozen=True, slots=True)
+class AttitudeMpcResult:
+    tau_flu_nm: np.ndarray  # torques to apply now (body FLU)
+    omega_cmd_rad_s: np.ndarray  # the 4 rotor speeds producing (thrust_n, tau), within limits
+    thrust_n: float  # F_r after the headroom clip
+    status: AttitudeMpcStatus
+    fallback: AttitudeMpcFallback | None
+    solve_time_s: float  # osqp's own run_time (setup excluded)
+    iterations: int
+    thrust_clipped: bool = False  # F_r was moved into the range that leaves torque authority
+
+
+_OK = {int(osqp.SolverStatus.OSQP_SOLVED): AttitudeMpcStatus.SOLVED,
+       int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE): AttitudeMpcStatus.INACCURATE}
+_OFFDIAG = ((0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1))  # scheduled entries of Abar22
+
+
+def _floats3(name: str, v) -> tuple[float, float, float]:
+    """Three finite floats from any 3-sequence, or a ValueError naming the argument."""
+    try:
+        a, b, c = v
+        a, b, c = float(a), float(b), float(c)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"AttitudeMpc.solve: {name} must be 3 finite numbers, got {v!r}") from exc
+    if not (math.isfinite(a) and math.isfinite(b) and math.isfinite(c)):
+        raise ValueError(f"AttitudeMpc.solve: {name} must be 3 finite numbers, got {v!r}")
+    return a, b, c
+
+
+class AttitudeMpc:
+    """P4 for one vehicle: build once, then ``solve`` every ``config.sample_s``."""
+
+    _CHECK_EVERY = 5  # osqp termination check period (its default 25 wastes iterations here)
+
+    def __init__(self, params: QuadParams, config: AttitudeMpcConfig = AttitudeMpcConfig()) -> None:
+        self.params = params
+        self.config = config
+        n, t = config.horizon, config.sample_s
+        self._n = n
+        nxs = 6 * n  # z = [x_1 .. x_N (6 each), tau_0 .. tau_N-1 (3 each)]
+        self._u0 = nxs
+        ix, iy, iz, jr = params.ix_kg_m2, params.iy_kg_m2, params.iz_kg_m2, params.jr_kg_m2
+        # offdiag(Abar22) = T * (a_i * rate + g_i * Omega), eq. (23) plus the gyro term.
+        self._a = (t * (iy - iz) / (2 * ix), t * (iz - ix) / (2 * iy), t * (ix - iy) / (2 * iz))
+        self._g = (-t * jr / ix, t * jr / iy)
+
+        # Cost: constant diagonal P; q = -diag * reference on the angle entries.
+        diag = np.zeros(9 * n)
+        for h in range(1, n + 1):
+            r = 6 * (h - 1)
+            diag[r:r + 3] = config.p_angle if h == n else config.q_angle
+            diag[r + 3:r + 6] = config.q_rate
+        diag[nxs:] = np.tile(config.r_torque, n)
+        self._q = np.zeros(9 * n)
+        self._q_angles = self._q[:nxs].reshape(n, 6)[:, :3]  # a view: written in place
+        self._q_weight = -diag[:nxs].reshape(n, 6)[:, :3].copy()
+        nz = np.flatnonzero(diag)
+        p_mat = sp.csc_matrix((diag[nz], (nz, nz)), shape=(9 * n, 9 * n))
+
+        # Constraints: dynamics (6N equalities), then the rotor limits (4N rows).
+        minv = np.linalg.inv(mixer_matrix(params))
+        lo2, hi2 = params.omega_min_rad_s**2, params.omega_max_rad_s**2
+        span = hi2 - lo2
+        self._m0 = np.tile(minv[:, 0] / span, n)  # Omega^2 / span per newton of thrust
+        self._lo2s, self._hi2s = lo2 / span, hi2 / span
+        room = config.thrust_headroom * span
+        self._f_lo = 4.0 * params.b_thrust * (lo2 + room)
+        self._f_hi = 4.0 * params.b_thrust * (hi2 - room)
+        bd = np.diag([t / ix, t / iy, t / iz])
+        dense = np.zeros((10 * n, 9 * n))
+        for h in range(n):  # rows 6h..6h+5: x_{h+1} - Ad x_h - Bd tau_h = 0
+            r, cu = 6 * h, nxs + 3 * h
+            dense[r:r + 6, r:r + 6] = np.eye(6)
+            if h >= 1:
+                c = r - 6
+                dense[r:r + 3, c:c + 3] = -np.eye(3)
+                dense[r:r + 3, c + 3:c + 6] = -t * np.eye(3)
+                dense[r + 3:r + 6, c + 3:c + 6] = -np.eye(3)
+                for i, j in _OFFDIAG:
+                    dense[r + 3 + i, c + 3 + j] = 1.0  # sentinel: keeps the entry in the pattern
+            dense[r + 3:r + 6, cu:cu + 3] = -bd
+            dense[nxs + 4 * h:nxs + 4 * h + 4, cu:cu + 3] = minv[:, 1:] / span
+        a_mat = sp.csc_matrix(dense)
+        a_mat.sort_indices()
+        pos = {}
+        for col in range(a_mat.shape[1]):
+            for k in range(a_mat.indptr[col], a_mat.indptr[col + 1]):
+                pos[(int(a_mat.indices[k]), col)] = k
+        self._ax_idx = np.array([[pos[(6 * h + 3 + i, 6 * (h - 1) + 3 + j)] for i, j in _OFFDIAG]
+                                 for h in range(1, n)], dtype=np.int64).reshape(-1, 6)
+        self._ax = a_mat.data.copy()
+        self._ax[self._ax_idx] = 0.0
+        self._l = np.zeros(10 * n)
+        self._u = np.zeros(10 * n)
+        self._l_rot, self._u_rot = self._l[nxs:], self._u[nxs:]  # views
+        self._thrust = math.nan
+        self._sched = (0.0,) * 6  # the scheduled entries now in the solver
+
+        self._solver = osqp.OSQP()
+        self._solver.setup(p_mat, self._q, a_mat, self._l, self._u, eps_abs=config.eps_abs,
+                           eps_rel=config.eps_rel, max_iter=config.max_iter, warm_starting=True,
+                           polishing=False, check_termination=self._CHECK_EVERY, verbose=False)
+        self._solver.update(Ax=self._ax)
+        self._plan: np.ndarray | None = None  # last solved torque plan, (N, 3)
+        self._plan_age = 0
+
+    def reset(self) -> None:
+        """Forget the warm start and the fallback plan (e.g. on disarm)."""
+        self._cold_start()
+        self._plan = None
+        self._plan_age = 0
+
+    def _cold_start(self) -> None:
+        self._solver.warm_start(x=np.zeros(9 * self._n), y=np.zeros(10 * self._n))
+
+    def solve(self, euler_rad, rates_rad_s, euler_ref_rad, thrust_ref_n: float,
+              omega_net_rad_s: float) -> AttitudeMpcResult:
+        """One P4 step from the measured attitude and Euler-angle rates.
+
+        ``omega_net_rad_s`` is eq. (3) of the last applied rotor speeds. Returns the torques
+        and the rotor speeds to hold until the next sample. Raises ValueError on non-finite
+        input (and then changes nothing).
+        """
+        phi, theta, psi = _floats3("euler_rad", euler_rad)
+        wp, wq, wr = _floats3("rates_rad_s", rates_rad_s)
+        ref_r, ref_p, ref_y = _floats3("euler_ref_rad", euler_ref_rad)
+        f_ref, om = float(thrust_ref_n), float(omega_net_rad_s)
+        if not (math.isfinite(f_ref) and math.isfinite(om)):
+            raise ValueError(f"AttitudeMpc.solve: thrust_ref_n ({thrust_ref_n!r}) and "
+                             f"omega_net_rad_s ({omega_net_rad_s!r}) must be finite")
+        thrust = min(max(f_ref, self._f_lo), self._f_hi)
+        if thrust != self._thrust:
+            np.subtract(self._lo2s, self._m0 * thrust, out=self._l_rot)
+            np.subtract(self._hi2s, self._m0 * thrust, out=self._u_rot)
+            self._thrust = thrust
+        # Yaw error wrapped to [-pi, pi): move the yaw reference next to the current yaw.
+        ref_y = psi + (ref_y - psi + math.pi) % (2.0 * math.pi) - math.pi
+        np.multiply(self._q_weight, (ref_r, ref_p, ref_y), out=self._q_angles)
+
+        a, g, t = self._a, self._g, self.config.sample_s
+        o = (a[0] * wr + g[0] * om, a[0] * wq, a[1] * wr + g[1] * om, a[1] * wp, a[2] * wq, a[2] * wp)
+        x1 = (phi + t * wp, theta + t * wq, psi + t * wr,  # Ad x_0: the stage-0 equality
+              wp + o[0] * wq + o[1] * wr, wq + o[2] * wp + o[3] * wr, wr + o[4] * wp + o[5] * wq)
+        self._l[:6] = x1
+        self._u[:6] = x1
+        s = self._solver
+        tol = self.config.schedule_tol
+        if max(abs(o[i] - self._sched[i]) for i in range(6)) > tol:
+            self._ax[self._ax_idx] = (-o[0], -o[1], -o[2], -o[3], -o[4], -o[5])
+            self._sched = o
+            s.update(q=self._q, l=self._l, u=self._u, Ax=self._ax)
+        else:  # the model is unchanged within tol: no refactorisation
+            s.update(q=self._q, l=self._l, u=self._u)
+        res = s.solve(raise_error=False)
+        info = res.info
+        status = _OK.get(info.status_val, AttitudeMpcStatus.FAILED)
+        fallback = None
+        plan = res.x[self._u0:].reshape(self._n, 3) if status is not AttitudeMpcStatus.FAILED else None
+        if plan is not None and math.isfinite(float(plan.sum())):
+            self._plan, self._plan_age = plan.copy(), 0
+            tau = self._plan[0]
+        else:
+            status = AttitudeMpcStatus.FAILED
+            self._plan_age += 1
+            if self._plan is not None and self._plan_age < self._n:
+                tau, fallback = self._plan[self._plan_age], AttitudeMpcFallback.SHIFTED_PLAN
+            else:
+                tau, fallback = np.zeros(3), AttitudeMpcFallback.ZERO_TORQUE
+            log.debug("P4 failed (osqp: %s); applying %s", info.status, fallback.value)
+            self._cold_start()
+        omega, _ = rotor_speeds_from_wrench(thrust, tau, self.params)
+        return AttitudeMpcResult(tau.copy(), omega, thrust, status, fallback, float(info.run_time),
+                                 int(info.iter), thrust != f_ref)
