@@ -1,0 +1,498 @@
+"""The service side of one vehicle's MAVLink link (DESIGN.md section 3).
+
+One ``MavlinkLink`` per vehicle: its own UDP socket bound to 127.0.0.1:0, MAVLink 2 over
+pymavlink's common dialect, and ONE receive thread that blocks in ``select`` (no busy
+loop). The same thread sends our 1 Hz HEARTBEAT (so the vehicle learns our address and
+its GCS-lost failsafe stays quiet), a 1 Hz TIMESYNC, and notices when the vehicle's
+heartbeat stops. A thread per link rather than one selector for all links: 20+ threads
+that sleep in ``select`` cost nothing measurable, a slow callback or a burst on one link
+cannot delay another, and a link can be created and closed on its own (the service adds
+and drops vehicles at run time) without a shared loop to register with.
+
+Callers (the service's control thread, the web panel) send commands and setpoints from
+their own threads; one lock serialises packing (pymavlink's sequence number is not
+thread-safe), and a condition variable wakes whoever waits for an ACK or a telemetry sample.
+
+Commands follow MAVLink's command protocol: COMMAND_LONG, wait for the COMMAND_ACK of the
+same command id, resend with ``confirmation`` + 1 on timeout; MAV_RESULT_IN_PROGRESS stops
+the resending and extends the wait. Every wait gives up with ``LinkLost`` as soon as a
+connected vehicle falls silent, rather than waiting forever.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import select
+import socket
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+
+os.environ["MAVLINK20"] = "1"
+from pymavlink.dialects.v20 import common as mav  # noqa: E402
+
+from gcs.links.mavlink_telemetry import (  # noqa: E402
+    FlightMode, LandedState, SimClockEstimator, TelemetryStore, VehicleTelemetry, parse_flight_mode, px4_main_sub,
+)
+from vehicles import frames  # noqa: E402
+from vehicles.params import PAPER_QUAD, QuadParams  # noqa: E402
+
+__all__ = [
+    "LinkConfig", "MavlinkLink", "CommandAck", "LinkError", "LinkTimeout", "LinkLost", "LinkClosed",
+    "CommandRejected", "CommandTimeout", "FlightMode", "LandedState", "VehicleTelemetry",
+]
+
+log = logging.getLogger(__name__)
+
+_FORCE_DISARM_MAGIC = 21196.0  # MAV_CMD_COMPONENT_ARM_DISARM param2 that overrides checks
+_MAX_PACKET = 2048
+
+
+class LinkError(Exception):
+    """Base of every error of the MAVLink link."""
+
+
+class LinkTimeout(LinkError, TimeoutError):
+    """A wait (connection, telemetry) ran out of time."""
+
+
+class LinkLost(LinkError):
+    """The vehicle was connected and has fallen silent (no HEARTBEAT for ``lost_after_s``)."""
+
+
+class LinkClosed(LinkError):
+    """The link was closed while (or before) something waited on it."""
+
+
+class CommandRejected(LinkError):
+    """The vehicle answered a command with a final result other than ACCEPTED."""
+
+    def __init__(self, command: int, result: int) -> None:
+        self.command, self.result = int(command), int(result)
+        super().__init__(f"{_enum_name('MAV_CMD', command)} rejected: {_enum_name('MAV_RESULT', result)}")
+
+
+class CommandTimeout(LinkError, TimeoutError):
+    """No final COMMAND_ACK after every try."""
+
+    def __init__(self, command: int, attempts: int) -> None:
+        self.command, self.attempts = int(command), int(attempts)
+        super().__init__(f"{_enum_name('MAV_CMD', command)}: no COMMAND_ACK after {attempts} tries")
+
+
+def _enum_name(enum: str, value: int) -> str:
+    entry = mav.enums.get(enum, {}).get(int(value))
+    return entry.name if entry is not None else f"{enum}({value})"
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    """Who we are on the link and how patient we are (wall seconds)."""
+
+    own_sysid: int = 255
+    own_compid: int = mav.MAV_COMP_ID_MISSIONPLANNER
+    vehicle_compid: int = 1
+    heartbeat_period_s: float = 1.0
+    timesync_period_s: float = 1.0
+    lost_after_s: float = 2.0
+    command_timeout_s: float = 0.5
+    command_tries: int = 3
+    in_progress_timeout_s: float = 5.0
+    timesync_window: int = 8
+    sim_rate_hint: float = 1.0  # the vehicles' speed-up, used until TIMESYNC has fitted it
+
+    def __post_init__(self) -> None:
+        for name in ("own_sysid", "own_compid", "vehicle_compid"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 255:
+                raise ValueError(f"LinkConfig.{name} must be an integer in 1..255, got {v!r}")
+        for name in ("heartbeat_period_s", "timesync_period_s", "lost_after_s", "command_timeout_s",
+                     "in_progress_timeout_s", "sim_rate_hint"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0.0:
+                raise ValueError(f"LinkConfig.{name} must be a finite number > 0, got {v!r}")
+        if not isinstance(self.command_tries, int) or self.command_tries < 1:
+            raise ValueError(f"LinkConfig.command_tries must be an integer >= 1, got {self.command_tries!r}")
+        if not isinstance(self.timesync_window, int) or self.timesync_window < 1:
+            raise ValueError(f"LinkConfig.timesync_window must be an integer >= 1, got {self.timesync_window!r}")
+        if self.lost_after_s <= self.heartbeat_period_s:
+            raise ValueError("LinkConfig.lost_after_s must exceed heartbeat_period_s")
+
+
+@dataclass(frozen=True)
+class CommandAck:
+    """A command's final, accepted answer and what it took to get it."""
+
+    command: int
+    result: int
+    attempts: int  # COMMAND_LONGs sent (1 = no retry)
+    elapsed_s: float  # wall time from the first send to the final ACK
+
+
+class MavlinkLink:
+    """The service's end of one vehicle's MAVLink link. Use as a context manager."""
+
+    def __init__(self, sysid: int, port: int, *, host: str = "127.0.0.1", config: LinkConfig = LinkConfig(),
+                 params: QuadParams = PAPER_QUAD,
+                 on_connection_change: Callable[[int, bool], None] | None = None) -> None:
+        if isinstance(sysid, bool) or not isinstance(sysid, int) or not 1 <= sysid <= 255:
+            raise ValueError(f"vehicle system id must be an integer in 1..255, got {sysid!r}")
+        if isinstance(port, bool) or not isinstance(port, int) or not 1 <= port <= 65535:
+            raise ValueError(f"vehicle port must be an integer in 1..65535, got {port!r}")
+        if sysid == config.own_sysid:
+            raise ValueError(f"the link's own system id {config.own_sysid} equals the vehicle's")
+        self.sysid, self.config, self.params = sysid, config, params
+        self._vehicle_addr = (socket.gethostbyname(host), port)
+        self._on_change = on_connection_change
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._sock.bind(("127.0.0.1", 0))
+        self._sock.setblocking(False)
+        self._tx = mav.MAVLink(None, srcSystem=config.own_sysid, srcComponent=config.own_compid)
+        self._rx = mav.MAVLink(None)
+        self._rx.robust_parsing = True
+        self._tx_lock = threading.Lock()
+        self._cond = threading.Condition()
+        self._telemetry = TelemetryStore(sysid)
+        self._clock = SimClockEstimator(config.timesync_window, config.sim_rate_hint)
+        self._acks: dict[int, mav.MAVLink_command_ack_message] = {}
+        self._cmd_locks: dict[int, threading.Lock] = {}
+        self._pending_ts1: dict[int, float] = {}
+        self._connected = False
+        self._ever_connected = False
+        self._last_hb_wall_s = -math.inf
+        self._closed = False
+        self.tx_counts: dict[str, int] = {}
+        self.rx_counts: dict[str, int] = {}
+        self.command_retries = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"mavlink-link-{sysid}", daemon=True)
+        self._thread.start()
+
+    # ----- life cycle -----
+
+    @property
+    def local_address(self) -> tuple[str, int]:
+        """Where the vehicle sees us (our socket's address)."""
+        return self._sock.getsockname()
+
+    @property
+    def connected(self) -> bool:
+        """True while the vehicle's HEARTBEAT keeps arriving."""
+        with self._cond:
+            return self._connected
+
+    def close(self) -> None:
+        """Stop the thread, close the socket; waiting calls raise LinkClosed. Idempotent."""
+        with self._cond:
+            if self._closed:
+                return
+            self._closed = True
+            self._cond.notify_all()
+        self._stop.set()
+        try:  # wake select() now rather than at its next timeout
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM).sendto(b"", self.local_address)
+        except OSError:
+            pass
+        self._thread.join(timeout=5.0)
+        self._sock.close()
+
+    def __enter__(self) -> "MavlinkLink":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def wait_connected(self, timeout_s: float) -> None:
+        """Block until the vehicle's HEARTBEAT is seen; LinkTimeout if not within timeout_s."""
+        self._wait(lambda: self._connected, timeout_s, f"no HEARTBEAT from vehicle {self.sysid}",
+                   lost_raises=False)
+
+    # ----- telemetry -----
+
+    def telemetry(self) -> VehicleTelemetry | None:
+        """The latest snapshot (None until heartbeat, position and attitude have arrived)."""
+        with self._cond:
+            return self._telemetry.snapshot()
+
+    def wait_telemetry_after(self, t_sim_s: float, timeout_s: float) -> VehicleTelemetry:
+        """Block until a snapshot newer than the vehicle's sim time t_sim_s exists; return it."""
+        if not isinstance(t_sim_s, (int, float)) or math.isnan(t_sim_s):
+            raise ValueError(f"t_sim_s must be a number, got {t_sim_s!r}")
+        self._wait(lambda: self._telemetry.t_sim_s > t_sim_s, timeout_s,
+                   f"no telemetry of vehicle {self.sysid} newer than t_sim = {t_sim_s} s")
+        snap = self.telemetry()
+        assert snap is not None
+        return snap
+
+    @property
+    def rtt_s(self) -> float | None:
+        """Median TIMESYNC round-trip time over the last few exchanges (None before one)."""
+        with self._cond:
+            return self._clock.rtt_s
+
+    def sim_time_now_estimate(self) -> float | None:
+        """The vehicle's simulated time now (s), from TIMESYNC (None before the first answer)."""
+        with self._cond:
+            return self._clock.sim_time_at(time.monotonic())
+
+    # ----- commands -----
+
+    def command_long(self, command: int, params: Sequence[float] = (), *,
+                     timeout_s: float | None = None, tries: int | None = None) -> CommandAck:
+        """Send COMMAND_LONG and wait for its final ACK, resending on timeout.
+
+        Raises CommandRejected on a final result other than ACCEPTED, CommandTimeout after
+        ``tries`` unanswered sends, LinkLost if the vehicle falls silent meanwhile.
+        """
+        p = [float(v) for v in params] + [0.0] * (7 - len(params))
+        if len(p) != 7:
+            raise ValueError(f"COMMAND_LONG takes at most 7 params, got {len(params)}")
+        timeout_s = self.config.command_timeout_s if timeout_s is None else timeout_s
+        tries = self.config.command_tries if tries is None else tries
+        if not (math.isfinite(timeout_s) and timeout_s > 0.0) or tries < 1:
+            raise ValueError(f"need timeout_s > 0 and tries >= 1, got {timeout_s!r}, {tries!r}")
+        with self._cond:
+            lock = self._cmd_locks.setdefault(command, threading.Lock())
+        with lock:  # MAVLink allows one outstanding command per id and target
+            with self._cond:
+                self._check_usable(lost_raises=True)
+                self._acks.pop(command, None)
+            t0 = time.monotonic()
+            attempts = 0
+            while attempts < tries:
+                if attempts:
+                    self.command_retries += 1
+                    log.info("vehicle %d: %s unanswered, retry %d", self.sysid,
+                             _enum_name("MAV_CMD", command), attempts)
+                self._send(self._tx.command_long_encode(self.sysid, self.config.vehicle_compid, command,
+                                                        min(attempts, 255), *p))
+                attempts += 1
+                ack = self._await_ack(command, timeout_s)
+                if ack is None:
+                    continue
+                if ack.result == mav.MAV_RESULT_ACCEPTED:
+                    return CommandAck(command, ack.result, attempts, time.monotonic() - t0)
+                raise CommandRejected(command, ack.result)
+            raise CommandTimeout(command, attempts)
+
+    def _await_ack(self, command: int, timeout_s: float) -> mav.MAVLink_command_ack_message | None:
+        """The final ACK of ``command`` within timeout_s (IN_PROGRESS extends it), or None."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while True:
+                ack = self._acks.pop(command, None)
+                if ack is not None:
+                    if ack.result != mav.MAV_RESULT_IN_PROGRESS:
+                        return ack
+                    deadline = time.monotonic() + self.config.in_progress_timeout_s
+                self._check_usable(lost_raises=True)
+                remaining = deadline - time.monotonic()
+                if remaining <= 0.0:
+                    return None
+                self._cond.wait(remaining)
+
+    def arm(self) -> CommandAck:
+        return self.command_long(mav.MAV_CMD_COMPONENT_ARM_DISARM, [1.0])
+
+    def disarm(self, force: bool = False) -> CommandAck:
+        return self.command_long(mav.MAV_CMD_COMPONENT_ARM_DISARM, [0.0, _FORCE_DISARM_MAGIC if force else 0.0])
+
+    def set_mode(self, mode: FlightMode | str) -> CommandAck:
+        """MAV_CMD_DO_SET_MODE with PX4's (main, sub) custom mode; a name like "offboard" works."""
+        main, sub = px4_main_sub(parse_flight_mode(mode))
+        return self.command_long(mav.MAV_CMD_DO_SET_MODE, [float(mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED),
+                                                           float(main), float(sub)])
+
+    def takeoff(self, altitude_m: float) -> CommandAck:
+        """MAV_CMD_NAV_TAKEOFF to ``altitude_m`` above home, yaw unchanged (param4 NaN).
+
+        param7 is an AMSL altitude (as in PX4), so the link adds the home altitude it has
+        seen in HOME_POSITION / GLOBAL_POSITION_INT; without one it raises LinkError.
+        """
+        if not isinstance(altitude_m, (int, float)) or not math.isfinite(altitude_m) or altitude_m <= 0.0:
+            raise ValueError(f"takeoff altitude must be a finite number > 0 m, got {altitude_m!r}")
+        with self._cond:
+            home_amsl_m = self._telemetry.home_amsl_m
+        if home_amsl_m is None:
+            raise LinkError(f"vehicle {self.sysid}: home altitude unknown (no HOME_POSITION or "
+                            "GLOBAL_POSITION_INT yet), cannot form NAV_TAKEOFF's AMSL altitude")
+        return self.command_long(mav.MAV_CMD_NAV_TAKEOFF, [0.0, 0.0, 0.0, math.nan, math.nan, math.nan,
+                                                           home_amsl_m + float(altitude_m)])
+
+    def land(self) -> CommandAck:
+        return self.command_long(mav.MAV_CMD_NAV_LAND, [0.0, 0.0, 0.0, math.nan, math.nan, math.nan, math.nan])
+
+    def set_message_interval(self, msg_id: int, hz: float) -> CommandAck:
+        """Stream ``msg_id`` at ``hz`` (0 stops it; negative is a ValueError)."""
+        if not isinstance(hz, (int, float)) or not math.isfinite(hz) or hz < 0.0:
+            raise ValueError(f"message rate must be a finite number >= 0 Hz, got {hz!r}")
+        interval_us = -1.0 if hz == 0.0 else 1e6 / hz
+        return self.command_long(mav.MAV_CMD_SET_MESSAGE_INTERVAL, [float(msg_id), interval_us])
+
+    # ----- setpoints -----
+
+    def send_rotor_speeds(self, omega_rad_s: Sequence[float]) -> None:
+        """SET_ACTUATOR_CONTROL_TARGET group 0, controls[i] = Omega_i / Omega_max (rotors 1..4)."""
+        w = np.asarray(omega_rad_s, dtype=float)
+        lo, hi = self.params.omega_min_rad_s, self.params.omega_max_rad_s
+        if w.shape != (4,):
+            raise ValueError(f"rotor speeds must be 4 values (rotors 1 front, 2 right, 3 back, 4 left), got shape {w.shape}")
+        if not np.all(np.isfinite(w)) or np.any(w < lo) or np.any(w > hi):
+            raise ValueError(f"rotor speeds must be finite and in [{lo}, {hi}] rad/s, got {w.tolist()}")
+        controls = [float(v) / hi for v in w] + [0.0] * 4
+        self._send(self._tx.set_actuator_control_target_encode(
+            self._time_usec(), 0, self.sysid, self.config.vehicle_compid, controls))
+
+    def send_attitude(self, q_wxyz_enu_flu: Sequence[float], thrust_n: float) -> None:
+        """SET_ATTITUDE_TARGET: attitude (FLU->ENU, unit wxyz) as NED->FRD, thrust F / F_max."""
+        q = np.asarray(q_wxyz_enu_flu, dtype=float)
+        if q.shape != (4,) or not np.all(np.isfinite(q)) or abs(float(np.linalg.norm(q)) - 1.0) > 1e-3:
+            raise ValueError(f"attitude must be a finite unit quaternion (w, x, y, z), got {q.tolist()}")
+        f_max = self.params.thrust_max_n
+        if not isinstance(thrust_n, (int, float)) or not math.isfinite(thrust_n) or not 0.0 <= thrust_n <= f_max:
+            raise ValueError(f"thrust must be a finite number in [0, {f_max:.3f}] N, got {thrust_n!r}")
+        q_ned = frames.quat_enu_flu_to_ned_frd(q)
+        ignore_rates = (mav.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
+                        | mav.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
+                        | mav.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
+        self._send(self._tx.set_attitude_target_encode(
+            self._time_usec() // 1000 & 0xFFFFFFFF, self.sysid, self.config.vehicle_compid, ignore_rates,
+            [float(c) for c in q_ned], 0.0, 0.0, 0.0, float(thrust_n) / f_max))
+
+    # ----- internals -----
+
+    @staticmethod
+    def _time_usec() -> int:
+        return time.monotonic_ns() // 1000
+
+    def _send(self, msg: mav.MAVLink_message) -> None:
+        with self._tx_lock:
+            buf = msg.pack(self._tx)
+            name = msg.get_type()
+            self.tx_counts[name] = self.tx_counts.get(name, 0) + 1
+        try:
+            self._sock.sendto(buf, self._vehicle_addr)
+        except OSError as e:  # e.g. closed socket; the vehicle is simply not reached
+            log.debug("vehicle %d: send %s failed: %s", self.sysid, name, e)
+
+    def _check_usable(self, lost_raises: bool) -> None:
+        """Raise if a waiter should give up (call with self._cond held)."""
+        if self._closed:
+            raise LinkClosed(f"link to vehicle {self.sysid} is closed")
+        if lost_raises and self._ever_connected and not self._connected:
+            raise LinkLost(f"vehicle {self.sysid}: no HEARTBEAT for more than {self.config.lost_after_s} s")
+
+    def _wait(self, ready: Callable[[], bool], timeout_s: float, what: str, lost_raises: bool = True) -> None:
+        if not isinstance(timeout_s, (int, float)) or not timeout_s >= 0.0:
+            raise ValueError(f"timeout_s must be a number >= 0, got {timeout_s!r}")
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while not ready():
+                self._check_usable(lost_raises)
+                remaining = deadline - time.monotonic()
+                if remaining <= 0.0:
+                    raise LinkTimeout(f"{what} within {timeout_s} s")
+                self._cond.wait(remaining)
+
+    def _run(self) -> None:
+        """The receive thread: read, send heartbeat/timesync when due, watch liveness."""
+        next_hb = next_ts = time.monotonic()
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now >= next_hb:
+                self._send(self._tx.heartbeat_encode(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0,
+                                                     mav.MAV_STATE_ACTIVE))
+                next_hb = now + self.config.heartbeat_period_s
+            if now >= next_ts:
+                self._send_timesync(now)
+                next_ts = now + self.config.timesync_period_s
+            self._check_liveness(now)
+            wake = min(next_hb, next_ts)
+            if self._connected:  # also wake when the vehicle would count as lost
+                wake = min(wake, self._last_hb_wall_s + self.config.lost_after_s)
+            timeout = max(0.0, wake - now)
+            try:
+                readable, _, _ = select.select([self._sock], [], [], min(timeout, 0.5) + 1e-3)
+            except (OSError, ValueError):
+                break
+            if readable:
+                self._drain()
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                data, addr = self._sock.recvfrom(_MAX_PACKET)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as e:  # ICMP port unreachable and the like: the vehicle is not up (yet)
+                log.debug("vehicle %d: receive error %s", self.sysid, e)
+                return
+            if addr != self._vehicle_addr or not data:
+                continue
+            now = time.monotonic()
+            for msg in self._rx.parse_buffer(data) or []:
+                self._handle(msg, now)
+
+    def _handle(self, msg: mav.MAVLink_message, now: float) -> None:
+        name = msg.get_type()
+        if name == "BAD_DATA" or msg.get_srcSystem() != self.sysid:
+            return
+        self.rx_counts[name] = self.rx_counts.get(name, 0) + 1
+        became_connected = False
+        with self._cond:
+            if name == "HEARTBEAT":
+                if msg.type == mav.MAV_TYPE_GCS:
+                    return
+                self._last_hb_wall_s = now
+                became_connected = not self._connected
+                self._connected = self._ever_connected = True
+            if name == "COMMAND_ACK":
+                if msg.target_system in (0, self.config.own_sysid):
+                    self._acks[msg.command] = msg
+            elif name == "TIMESYNC":
+                self._on_timesync(msg, now)
+            self._telemetry.update(msg, now)
+            self._cond.notify_all()
+        if became_connected:
+            log.info("vehicle %d connected (from %s:%d)", self.sysid, *self._vehicle_addr)
+            self._notify(True)
+
+    def _send_timesync(self, now: float) -> None:
+        ts1 = time.monotonic_ns()
+        with self._cond:
+            self._pending_ts1[ts1] = now
+            for old in [k for k, t in self._pending_ts1.items() if now - t > 10.0]:
+                del self._pending_ts1[old]
+        self._send(self._tx.timesync_encode(0, ts1))
+
+    def _on_timesync(self, msg: mav.MAVLink_timesync_message, now: float) -> None:
+        """An answer to ours (ts1 echoed, tc1 = vehicle sim ns), or a request to answer."""
+        if msg.tc1 == 0:  # the vehicle asks for our clock
+            self._send(self._tx.timesync_encode(time.monotonic_ns(), msg.ts1))
+            return
+        if self._pending_ts1.pop(msg.ts1, None) is None:
+            return
+        self._clock.add(msg.ts1 / 1e9, msg.tc1 / 1e9, time.monotonic_ns() / 1e9)
+
+    def _check_liveness(self, now: float) -> None:
+        with self._cond:
+            lost = self._connected and now - self._last_hb_wall_s > self.config.lost_after_s
+            if lost:
+                self._connected = False
+                self._cond.notify_all()
+        if lost:
+            log.warning("vehicle %d lost: no HEARTBEAT for %.1f s", self.sysid, now - self._last_hb_wall_s)
+            self._notify(False)
+
+    def _notify(self, connected: bool) -> None:
+        if self._on_change is None:
+            return
+        try:
+            self._on_change(self.sysid, connected)
+        except Exception:  # a faulty callback must not kill the receive thread
+            log.exception("vehicle %d: connection callback failed", self.sysid)
