@@ -186,6 +186,7 @@ class AutopilotConfig:
             raise ValueError(f"AutopilotConfig.max_tilt_rad must be in (0, pi/2), got {self.max_tilt_rad!r}")
         if not isinstance(self.attitude_mpc, AttitudeMpcConfig):
             raise ValueError("AutopilotConfig.attitude_mpc must be an AttitudeMpcConfig")
+        self.gains()  # validates the cascade's gains and limits (> 0 where they must be)
 
     def gains(self) -> PositionGains:
         return PositionGains(self.kp_xy, self.kp_z, self.kv_xy, self.kv_z, self.kd_xy, self.kd_z,
@@ -226,6 +227,7 @@ class Autopilot:
         self._state: KinematicView | None = None
         self._on_ground = True
         self._ground_since_t: float | None = None
+        self._touchdown_t: float | None = None  # LAND: when the ground was reached
         # offboard
         self._setpoint: RotorSetpoint | AttitudeSetpoint | None = None
         self._setpoint_t: float | None = None
@@ -448,13 +450,15 @@ class Autopilot:
 
     def _run_land(self, t_s: float, s: KinematicView, rotor: np.ndarray) -> np.ndarray:
         if self._on_ground:
-            if self._landed is not LandedState.ON_GROUND:
+            if self._touchdown_t is None:
+                self._touchdown_t = t_s
                 self._landed = LandedState.ON_GROUND
                 self._event(Severity.INFO, "Touch-down")
-            if self._ground_for(t_s) >= self.config.land_disarm_delay_s:
+            if t_s - self._touchdown_t >= self.config.land_disarm_delay_s:
                 self._disarm("Landing complete: disarmed")
                 return np.zeros(4)
             return self._idle()
+        self._touchdown_t = None
         self._landed = LandedState.LANDING
         target = np.array([self._land_xy_enu_m[0], self._land_xy_enu_m[1], s.p_enu_m[2]])
         return self._fly_to(t_s, s, rotor, target, -self.config.land_speed_m_s)
@@ -526,6 +530,7 @@ class Autopilot:
                     failsafe: Failsafe = Failsafe.NONE) -> None:
         p, yaw = self._here()
         self._land_xy_enu_m = p[:2].copy()
+        self._touchdown_t = None
         self._hold_yaw_rad = yaw
         self._enter(FlightMode.LAND, text, severity=severity, failsafe=failsafe)
         if self._landed is not LandedState.ON_GROUND:
