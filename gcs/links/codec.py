@@ -343,8 +343,8 @@ def _decode_telemetry(buf: bytes, h: Header) -> Telemetry:
     if len(buf) != _TELEM.size:
         raise DecodeError(RejectReason.BAD_LENGTH, f"TELEMETRY is {_TELEM.size} bytes, got {len(buf)}")
     v = _TELEM.unpack(buf)
-    role, mode, armed, failsafe, valid = v[5:10]
-    f = v[10:]
+    role, mode, armed, failsafe, valid = v[6:11]
+    f = v[11:]
     if not all(math.isfinite(x) for x in f):
         raise DecodeError(RejectReason.NON_FINITE, "TELEMETRY has a non-finite float")
     if valid & ~7 or armed > 1:

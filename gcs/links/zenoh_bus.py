@@ -412,11 +412,17 @@ class ZenohBus:
     # ------------------------------------------------------------ commands
     def serve_commands(self, handler: Callable[[Command], tuple[ReplyStatus, str]]) -> None:
         """Answer every command with ``handler``'s (status, message). It runs on a zenoh
-        thread: validate and enqueue, do not fly there. Undecodable commands are refused."""
+        thread: validate and enqueue, do not fly there. Undecodable commands are refused.
+        Declare the service's presence token *after* this: declarations reach a peer in
+        order, so a viewer that sees the service alive can also reach its queryable."""
         s = self._require_session()
         self._decls.append(s.declare_queryable(self.keys.cmd, lambda q: self._on_query(q, handler)))
 
     def _on_query(self, query: zenoh.Query, handler) -> None:
+        with query:  # dropping the query finalises it, so the querier stops waiting at once
+            self._answer(query, handler)
+
+    def _answer(self, query: zenoh.Query, handler) -> None:
         key = self.keys.cmd
         buf = query.payload.to_bytes() if query.payload is not None else b""
         code, in_reply_to = None, 0
