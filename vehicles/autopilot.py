@@ -24,6 +24,10 @@ Failsafes (:class:`Failsafe`): offboard setpoints older than ``offboard_timeout_
 -> HOLD where the vehicle is; once a ground station has been heard, silence for longer than
 ``gcs_timeout_s`` while flying -> LAND. A failsafe stays reported until a mode command or
 disarming clears it. STATUSTEXT-worthy events queue for :meth:`Autopilot.drain_events`.
+
+``Autopilot.config`` may be replaced while running (the parameter protocol does): timeouts,
+takeoff and landing settings, the idle speed and the setpoint tilt limit are read at use; the
+gains, speed limits and P4 settings are built into their controllers once, in the constructor.
 """
 
 from __future__ import annotations
@@ -142,9 +146,12 @@ Command = Arm | SetMode | Takeoff | Land | RotorSetpoint | AttitudeSetpoint
 class AutopilotConfig:
     """Timeouts, speeds and gains (SI). Flat numbers, so they can be MAVLink parameters.
 
-    Default gains are tuned for the paper's quad (Table 1) with the default P4 (50 Hz): a
-    2 m step settles in about 2.5 s without overshoot to speak of; the vertical climb is
-    bounded by U_tr's small upward margin (0.8 m/s^2, ERRATA.md item 7).
+    Default gains are tuned for the paper's quad (Table 1) with the default P4 (50 Hz, whose
+    10 deg attitude step takes ~0.5 s to 90 %: the horizontal loop must stay well below it,
+    and ``kd_xy`` feeds back the acceleration the present attitude produces, which damps that
+    lag). Measured on both plants: a 2 m horizontal step settles to 5 cm in 2.7 s with 2 cm
+    overshoot; the 2 m takeoff in 2.8-2.9 s with < 5 mm overshoot, its climb bounded by
+    U_tr's small upward margin (0.8 m/s^2, ERRATA.md item 7).
     """
 
     offboard_timeout_s: float = 0.5
@@ -369,7 +376,7 @@ class Autopilot:
             if not self._setpoint_recent(t_s):
                 return self._deny(t_s, "OFFBOARD denied: no setpoint in the last "
                                        f"{self.config.offboard_timeout_s:g} s (stream setpoints first)")
-            self._enter(FlightMode.OFFBOARD, "OFFBOARD")
+            self._enter(FlightMode.OFFBOARD, "Mode OFFBOARD")
             return Reply(CommandResult.ACCEPTED)
         if mode is FlightMode.LAND:
             if not self._armed:
@@ -377,7 +384,7 @@ class Autopilot:
             self._start_land("Landing")
             return Reply(CommandResult.ACCEPTED)
         self._set_hold_here()
-        self._enter(FlightMode.HOLD, "HOLD")
+        self._enter(FlightMode.HOLD, "Mode HOLD")
         return Reply(CommandResult.ACCEPTED)
 
     def _handle_setpoint(self, t_s: float, sp: RotorSetpoint | AttitudeSetpoint) -> Reply:
@@ -546,6 +553,9 @@ class Autopilot:
             self._setpoint_t = None
         self._mode = mode
         self._failsafe = failsafe
+        if mode in (FlightMode.HOLD, FlightMode.OFFBOARD) and self._landed in (LandedState.TAKING_OFF,
+                                                                                LandedState.LANDING):
+            self._landed = LandedState.IN_AIR  # an interrupted takeoff or landing: flying now
         self._event(severity, text)
 
     def _disarm(self, text: str) -> None:

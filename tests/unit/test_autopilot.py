@@ -329,3 +329,18 @@ def test_land_on_the_ground_disarms_and_time_must_be_finite():
 def test_config_rejects_bad_values(changes):
     with pytest.raises(ValueError):
         AutopilotConfig(**changes)
+
+
+def test_hold_during_takeoff_stops_the_climb_where_it_is():
+    sim = Sim(DynamicsModel.PAPER)
+    sim.handle(Arm(True))
+    sim.handle(Takeoff(altitude_m=5.0))
+    sim.run(3.0)
+    assert sim.ap.mode is FlightMode.TAKEOFF and 0.5 < sim.p[2] < 4.0
+    assert sim.handle(SetMode(FlightMode.HOLD)).result is CommandResult.ACCEPTED
+    assert sim.ap.landed_state is LandedState.IN_AIR
+    target = sim.ap.hold_target_enu_m.copy()
+    sim.run(5.0)
+    assert np.linalg.norm(sim.p - target) < 0.5 and abs(sim.p[2] - target[2]) < 0.5
+    sim.run(3.0)
+    assert np.linalg.norm(sim.p - target) < 0.05 and np.linalg.norm(sim.v) < 0.05
