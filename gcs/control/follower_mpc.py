@@ -31,6 +31,11 @@ Design choices (where the paper is open):
   upward thrust at every step (z is monotone in every u_z, so that plan attains every
   zmax(h) at once). The QP is therefore always feasible (on the ground, falling, or below
   ground) and the bound is exact whenever it can be met; no slack variables, no penalty tuning.
+* P3's default prediction is ZERO_INPUT (the paper's equation). On Example One the two
+  variants are within a sample or two of each other, but on a graph with mutual
+  follower-follower edges (``v_formation`` with cross links) CONSTANT_INPUT makes the pairs
+  chase each other's held accelerations and the far ranks oscillate without settling, while
+  ZERO_INPUT converges. CONSTANT_INPUT stays selectable.
 * Fallback on a failed solve: the previous good plan shifted by one sample per failure
   (SHIFTED_PLAN), and after N failures u_tr = 0 (HOVER: hover thrust, level attitude).
 """
@@ -171,7 +176,7 @@ class FollowerMpcConfig:
     q: float = 1.0
     p: float = 1.0
     r: float = 0.1
-    prediction: NeighbourPrediction = NeighbourPrediction.CONSTANT_INPUT
+    prediction: NeighbourPrediction = NeighbourPrediction.ZERO_INPUT  # P3 only; see the module doc
     discretisation: Discretisation = Discretisation.ZERO_ORDER_HOLD
     z_min_m: float = 0.0
     warm_start: bool = True
@@ -360,9 +365,9 @@ class FollowerMpc:
     def set_offsets(self, offsets: Mapping[int, Sequence[float]]) -> None:
         """Replace the neighbour set and offsets live (validated first; nothing changes on error)."""
         new = _validate_offsets(offsets)
-        old = (self._offsets, self._g_sx, self._g_su, self._q_offset)
+        count_before = len(self._offsets)
         self._apply_offsets(new)
-        if len(new) != len(old[0]):
+        if len(new) != count_before:  # the Hessian scales with the number of neighbours
             hess = self._hessian()
             self._solver.update(Px=hess[self._p_rows, self._p_cols][self._p_order])
         log.info("follower MPC offsets now %s", {j: d.tolist() for j, d in new.items()})

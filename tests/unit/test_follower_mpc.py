@@ -26,7 +26,7 @@ def _nd(sysid: int, x, plan, t_s: float = 0.0) -> NeighbourData:
     return NeighbourData(sysid, np.asarray(x, float), np.asarray(plan, float), t_s)
 
 
-def simulate(formation: Formation, info: InfoPattern, prediction=NeighbourPrediction.CONSTANT_INPUT,
+def simulate(formation: Formation, info: InfoPattern, prediction=NeighbourPrediction.ZERO_INPUT,
              duration_s: float = 30.0, leader_start=None, followers_start=None, warm_start: bool = True,
              discretisation=Discretisation.ZERO_ORDER_HOLD):
     """Synchronous loop of ideal double integrators (exact ZOH at T): every agent solves at k
@@ -104,8 +104,10 @@ def test_example_one_reaches_formation(info, prediction, leader_start) -> None:
         assert time_to_formation(t, e) is not None
 
 
-def test_v_formation_with_follower_follower_edges_converges() -> None:
-    t, errors, _ = simulate(v_formation(10), InfoPattern.FULL, duration_s=45.0)
+@pytest.mark.parametrize("info", list(InfoPattern))
+def test_v_formation_with_follower_follower_edges_converges(info) -> None:
+    # P3 with the default ZERO_INPUT prediction (CONSTANT_INPUT oscillates on these mutual edges).
+    t, errors, _ = simulate(v_formation(10), info, NeighbourPrediction.ZERO_INPUT, duration_s=45.0)
     worst = max(e[-1] for e in errors.values())
     assert worst < 0.05, f"worst final formation error {worst:.3f} m"
 
@@ -206,6 +208,17 @@ def test_prediction_age_follows_stamps() -> None:
     np.testing.assert_allclose(assumed_trajectory(data, cfg, age_steps=0)[0], X_J)
     two = assumed_trajectory(data, cfg, age_steps=2)
     np.testing.assert_allclose(two[0], _rollout(X_J, PLAN_J[:2], Discretisation.ZERO_ORDER_HOLD)[2])
+
+
+def test_solve_with_stamps_matches_the_one_sample_default() -> None:
+    cfg = FollowerMpcConfig(info=InfoPattern.FULL)
+    data = {1: _nd(1, X_J, 0.5 * PLAN_J, t_s=6.0)}
+    x0 = np.array([0.0, 1.0, 2.0, 0.0, 0.0, 0.0])
+    default = FollowerMpc(PAPER_QUAD, {1: [2, 0, 2]}, cfg).solve(x0, data)
+    stamped = FollowerMpc(PAPER_QUAD, {1: [2, 0, 2]}, cfg).solve(x0, data, now_s=6.0 + T)
+    np.testing.assert_allclose(stamped.plan, default.plan, atol=1e-9)
+    fresh = FollowerMpc(PAPER_QUAD, {1: [2, 0, 2]}, cfg).solve(x0, data, now_s=6.0)
+    assert np.abs(fresh.plan - default.plan).max() > 1e-3  # age 0: the data is used as it is
 
 
 @pytest.mark.parametrize("info", list(InfoPattern))
