@@ -394,6 +394,12 @@ class Autopilot:
                               key="invalid setpoint")
         if not self._armed:
             return self._deny(t_s, "setpoint rejected: disarmed")
+        # keep a private copy: the caller may reuse its array
+        if isinstance(sp, RotorSetpoint):
+            sp = RotorSetpoint(np.array(sp.omega_rad_s, dtype=float).reshape(4))
+        else:
+            sp = AttitudeSetpoint(frames.quat_normalize(np.array(sp.q_wxyz_enu_flu, dtype=float).reshape(4)),
+                                  float(sp.thrust_n))
         if self._mode is FlightMode.OFFBOARD:
             if type(sp) is not type(self._setpoint):
                 self._next_solve_t = None  # the next update solves P4 at once

@@ -344,3 +344,14 @@ def test_hold_during_takeoff_stops_the_climb_where_it_is():
     assert np.linalg.norm(sim.p - target) < 0.5 and abs(sim.p[2] - target[2]) < 0.5
     sim.run(3.0)
     assert np.linalg.norm(sim.p - target) < 0.05 and np.linalg.norm(sim.v) < 0.05
+
+
+def test_a_setpoint_is_copied_so_the_sender_cannot_change_it_afterwards():
+    sim = Sim(DynamicsModel.PAPER)
+    take_off(sim, duration_s=4.0)
+    w = np.full(4, HOVER)
+    enter_offboard(sim, RotorSetpoint(w))
+    assert sim.handle(RotorSetpoint(w)).result is CommandResult.ACCEPTED
+    w[:] = 0.0
+    sim.run(0.02)
+    np.testing.assert_allclose(sim.last_cmd, HOVER)
