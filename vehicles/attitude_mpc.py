@@ -28,19 +28,38 @@ each solve updates ``q`` (reference), ``l``/``u`` (initial state, thrust) and ``
 six scheduled entries of each Abar22 block, written through a precomputed index map into
 a copy of the constant data), and osqp warm-starts from its previous solution.
 
-Settings (measured with the closed loops of tests/unit/test_attitude_mpc.py, physics at
-250 Hz, torque held between samples, 10 deg roll and pitch steps):
+Settings, measured in closed loop (the plant of vehicles.plant at 250 Hz, the MPC output
+held between samples; settling = within 0.5 deg for good, ovs = overshoot in deg; the
+steps are tests in tests/unit/test_attitude_mpc.py):
 
-- The paper's preset (Tbar = 0.1 s, Nbar = 3, Q = P = I, R = I) is NOT usable on either
-  plant. With explicit Euler and Nbar = 3, tau_0 reaches the angle only at stage 2 and
-  the whole horizon is 0.3 s, while the held torque acts for 0.1 s on a plant whose
-  torque-to-angle response is a double integrator: the loop overshoots and oscillates
-  (see the module's ``__main__``-free measurements in the report / tests).
-- The default (``AttitudeMpcConfig()``) samples at 20 ms (5 physics steps, 50 Hz) with a
-  0.4 s horizon (N = 20), Q = P = I on angles, a small rate weight, and R = 5 on torques
-  (torques are ~0.1 N m, angles ~0.1 rad, so R = I would be almost free). A 20 ms sample
-  leaves the 30 ms rotor lag of the rigid-body plant as the main unmodelled delay; the
-  rate weight gives the damping that lag would otherwise eat.
+====================  =================  =================  ====================
+preset                10 deg roll/pitch  90 deg yaw turn    worst of the others
+====================  =================  =================  ====================
+paper, paper model    0.43 s (0.4 ovs)   no (41 deg ovs)    (not run)
+paper, rigid body     0.64-0.67 s (1.0)  no (48 deg ovs)    3 rad/s kick: no
+default, paper model  0.54 s (0.1 ovs)   2.26 s (1 deg)     (not run)
+default, rigid body   0.49 s (0.0)       2.73 s (6 deg)     kick 2.8 s
+====================  =================  =================  ====================
+
+- The paper's preset (Tbar = 0.1 s, Nbar = 3, Q = P = I, R = I) works for small roll and
+  pitch steps, but its horizon is 0.3 s: with the yaw torque limited to ~0.07 N m by the
+  mixer, braking a yaw turn takes longer than the MPC can see, so a 90 deg turn overshoots
+  by ~45 deg and does not settle in 4 s; a 3 rad/s rate kick does not settle either, and a
+  60 ms rotor lag stretches the 10 deg step to 1.4 s. A 10 Hz held torque is also only
+  3x faster than the upper layer's T = 0.3 s, which leaves the cascade little separation.
+- The default samples at 40 ms (10 physics steps, 25 Hz) over N = 10 (0.4 s), Q = P = I,
+  R = I, plus a small rate weight (0.01, 0.01, 0.05). What matters is the horizon in
+  seconds: below ~0.3 s without a rate weight the loop rings or drifts (T = 0.02, N = 8
+  did not settle); 20 ms with N = 20 settles no better and costs ~2.5x the solve time.
+  The yaw-rate weight removes the yaw overshoot; the roll/pitch rate weight costs 0.07 s
+  on the nominal step but settles a 60 ms-lag plant in 0.40 s instead of 0.60 s.
+- ``schedule_tol``: Abar22 is re-sent to osqp (which then re-factors its KKT matrix, about
+  half of a solve) only when a scheduled entry moved by more than 1e-4 (at T = 40 ms an
+  entry moves ~0.014 per rad/s, so ~7 mrad/s of rate change). The closed loops above are
+  identical with 0, 1e-4 and 1e-3; the median osqp time halves. The paper preset uses 0.
+
+Not modelled: rotor lag and any torque disturbance (no integral action: a constant
+disturbance torque leaves a steady angle offset for the upper layer to absorb).
 """
 
 from __future__ import annotations
@@ -86,7 +105,7 @@ class AttitudeMpcConfig:
     r_torque: Vec3 = (1.0, 1.0, 1.0)  # R_ro on (tau_x, tau_y, tau_z), 1/(N m)^2
     q_rate: Vec3 = (0.01, 0.01, 0.05)  # not in the paper: weight on predicted Euler rates
     thrust_headroom: float = 0.03  # fraction of the Omega^2 range kept free for torques
-    schedule_tol: float = 1e-6  # re-factor only when an Abar22 entry moves by more than this
+    schedule_tol: float = 1e-4  # re-factor only when an Abar22 entry moves by more than this
     eps_abs: float = 1e-4
     eps_rel: float = 1e-4
     max_iter: int = 500
