@@ -6,6 +6,7 @@ event; the test reads them with deadlines, and stops every process by PID in ``f
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -22,7 +23,9 @@ import numpy as np
 import pytest
 import zenoh
 
-from gcs.links.codec import InfoPattern, encode_state_full, encode_state_limited
+from gcs.links.codec import (
+    Failsafe, InfoPattern, Telemetry, WireMode, encode_state_full, encode_state_limited,
+)
 from gcs.links.command_codec import Command, CommandCode, ReplyStatus
 from gcs.links.keys import Role
 from gcs.links.zenoh_bus import (
@@ -296,10 +299,34 @@ def test_latest_value_wins_and_counters(pair):
     with pytest.raises(ValueError):
         port.publish_state(InfoPattern.FULL, 0.3, np.zeros(5), plan)  # nothing sent
     assert a.state_bytes_sent(2) == 89 * a.tx_counters()[key].messages
+    tel = Telemetry(sysid=2, seq=0, t_sim_s=0.3, role=Role.FOLLOWER, mode=WireMode.HOLD,
+                    armed=True, failsafe=Failsafe.SETPOINT_TIMEOUT, p_enu_m=(1.0, 2.0, 3.0),
+                    q_wxyz=(1.0, 0.0, 0.0, 0.0), v_enu_m_s=(0.0, 0.0, 0.0),
+                    rotor_rad_s=(557.0, 557.0, 557.0, 557.0), error_m=0.5)
+
+    def telemetry_seen() -> bool:
+        port.publish_telemetry(tel)
+        return 2 in b.latest_telemetry()
+    assert poll_until(telemetry_seen, DEADLINE_S)
+    got = b.latest_telemetry()[2]
+    assert got.mode is WireMode.HOLD and got.error_m == 0.5 and got.solve_time_s is None
+    with pytest.raises(ValueError):
+        port.publish_telemetry(dataclasses.replace(tel, sysid=3))
     port.close()  # graceful leave: the token goes
     assert poll_until(lambda: (Role.FOLLOWER, 2) not in b.alive(), DEADLINE_S)
     with pytest.raises(RuntimeError):
         port.publish_state(InfoPattern.LIMITED, 0.3, np.zeros(6), plan)
+
+
+def test_gossip_turns_a_star_into_a_mesh():
+    """Two peers that only know the hub's port end up linked to each other directly (peers
+    do not forward for one another in Zenoh's default peer-to-peer routing)."""
+    port = free_port()
+    with ZenohBus(BusConfig.loopback("mesh", port)), \
+            ZenohBus(BusConfig.loopback("mesh", free_port(), [port])) as a, \
+            ZenohBus(BusConfig.loopback("mesh", free_port(), [port])) as b:
+        b_zid = str(b.session.zid())
+        assert poll_until(lambda: b_zid in {str(z) for z in a.session.info.peers_zid()}, DEADLINE_S)
 
 
 # ---------------------------------------------------------------- configuration
