@@ -26,7 +26,7 @@ import math
 import struct
 from dataclasses import dataclass
 from enum import IntEnum
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 
 import numpy as np
 
@@ -100,8 +100,9 @@ class Failsafe(IntEnum):
     OTHER = 255
 
 
-@dataclass(frozen=True, slots=True)
-class Header:
+class Header(NamedTuple):
+    """The decoded header (a NamedTuple: it is built for every message received)."""
+
     kind: Kind
     sysid: int
     seq: int
@@ -124,6 +125,29 @@ def _floats(name: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
     if not np.isfinite(a).all():
         raise ValueError(f"{name} must be finite, got {a!r}")
     return a
+
+
+_COUNT_STRUCTS: dict[int, struct.Struct] = {}
+
+
+def _all_finite(buf: bytes, offset: int, count: int) -> bool:
+    """Finite check on raw little-endian f64s; for a few dozen floats struct + math beats
+    a numpy call several times over."""
+    s = _COUNT_STRUCTS.get(count)
+    if s is None:
+        s = _COUNT_STRUCTS[count] = struct.Struct(f"<{count}d")
+    return all(map(math.isfinite, s.unpack_from(buf, offset)))
+
+
+def _float_bytes(name: str, value: object, shape: tuple[int, ...]) -> bytes:
+    """Little-endian f64 bytes of ``value`` after checking its shape and finiteness."""
+    a = np.asarray(value, dtype=_F64)
+    if a.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {a.shape}")
+    b = a.tobytes()
+    if not _all_finite(b, 0, a.size):
+        raise ValueError(f"{name} must be finite, got {a!r}")
+    return b
 
 
 def _frozen(name: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
@@ -213,32 +237,31 @@ class StateFull:
 def encode_state_limited(sysid: int, seq: int, t_sim_s: float, x_tr, u_tr_first_m_s2) -> bytes:
     """P3 payload (89 bytes). Raises ValueError on bad input."""
     _check_header_fields(sysid, seq, t_sim_s)
-    x = _floats("x_tr", x_tr, (6,))
-    u = _floats("u_tr_first_m_s2", u_tr_first_m_s2, (3,))
-    return _LIMITED.pack(MAGIC, VERSION, Kind.STATE_LIMITED, sysid, seq, t_sim_s, *x, *u)
+    x = _float_bytes("x_tr", x_tr, (6,))
+    u = _float_bytes("u_tr_first_m_s2", u_tr_first_m_s2, (3,))
+    return HEADER.pack(MAGIC, VERSION, Kind.STATE_LIMITED, sysid, seq, t_sim_s) + x + u
 
 
 def encode_state_full(sysid: int, seq: int, t_sim_s: float, x_tr, plan_tr_m_s2) -> bytes:
     """P2 payload (19 + 8 * (6 + 3N) bytes; 307 for N = 10). Raises ValueError on bad input."""
     _check_header_fields(sysid, seq, t_sim_s)
-    x = _floats("x_tr", x_tr, (6,))
+    x = _float_bytes("x_tr", x_tr, (6,))
     plan = np.asarray(plan_tr_m_s2, dtype=_F64)
     if plan.ndim != 2 or plan.shape[1] != 3 or not 1 <= plan.shape[0] <= MAX_HORIZON:
         raise ValueError(f"plan_tr_m_s2 must have shape (N, 3), 1 <= N <= {MAX_HORIZON}, "
                          f"got {plan.shape}")
-    if not np.isfinite(plan).all():
-        raise ValueError("plan_tr_m_s2 must be finite")
+    p = _float_bytes("plan_tr_m_s2", plan, plan.shape)
     head = _FULL_HEAD.pack(MAGIC, VERSION, Kind.STATE_FULL, sysid, seq, t_sim_s, plan.shape[0])
-    return head + x.tobytes() + np.ascontiguousarray(plan).tobytes()
+    return head + x + p
 
 
 def _decode_limited(buf: bytes, h: Header) -> StateLimited:
     if len(buf) != _LIMITED.size:
         raise DecodeError(RejectReason.BAD_LENGTH,
                           f"STATE_LIMITED is {_LIMITED.size} bytes, got {len(buf)}")
-    a = np.frombuffer(buf, dtype=_F64, count=9, offset=HEADER.size)
-    if not np.isfinite(a).all():
+    if not _all_finite(buf, HEADER.size, 9):
         raise DecodeError(RejectReason.NON_FINITE, "STATE_LIMITED has a non-finite float")
+    a = np.frombuffer(buf, dtype=_F64, count=9, offset=HEADER.size)
     return _trusted(StateLimited, sysid=h.sysid, seq=h.seq, t_sim_s=h.t_sim_s,
                     x_tr=a[:6], u_tr_first_m_s2=a[6:])
 
@@ -253,9 +276,9 @@ def _decode_full(buf: bytes, h: Header) -> StateFull:
     if len(buf) != want:
         raise DecodeError(RejectReason.BAD_LENGTH,
                           f"STATE_FULL with N={n} is {want} bytes, got {len(buf)}")
-    a = np.frombuffer(buf, dtype=_F64, count=6 + 3 * n, offset=_FULL_HEAD.size)
-    if not np.isfinite(a).all():
+    if not _all_finite(buf, _FULL_HEAD.size, 6 + 3 * n):
         raise DecodeError(RejectReason.NON_FINITE, "STATE_FULL has a non-finite float")
+    a = np.frombuffer(buf, dtype=_F64, count=6 + 3 * n, offset=_FULL_HEAD.size)
     return _trusted(StateFull, sysid=h.sysid, seq=h.seq, t_sim_s=h.t_sim_s,
                     x_tr=a[:6], plan_tr_m_s2=a[6:].reshape(n, 3))
 
@@ -363,6 +386,9 @@ def _decode_telemetry(buf: bytes, h: Header) -> Telemetry:
 
 # ---------------------------------------------------------------- dispatch
 
+_KINDS = {k.value: k for k in Kind}
+
+
 def decode_header(buf: bytes) -> Header:
     """Check magic, version and kind; raise DecodeError otherwise."""
     if len(buf) < HEADER.size:
@@ -372,10 +398,9 @@ def decode_header(buf: bytes) -> Header:
         raise DecodeError(RejectReason.BAD_MAGIC, f"magic {magic!r}, want {MAGIC!r}")
     if version != VERSION:
         raise DecodeError(RejectReason.BAD_VERSION, f"layout version {version}, this reads {VERSION}")
-    try:
-        k = Kind(kind)
-    except ValueError:
-        raise DecodeError(RejectReason.BAD_KIND, f"unknown kind {kind}") from None
+    k = _KINDS.get(kind)
+    if k is None:
+        raise DecodeError(RejectReason.BAD_KIND, f"unknown kind {kind}")
     if not math.isfinite(t):
         raise DecodeError(RejectReason.NON_FINITE, "t_sim_s is not finite")
     return Header(k, sysid, seq, t)
