@@ -76,7 +76,9 @@ def clip_rotor_speeds(omega: np.ndarray, p: QuadParams) -> np.ndarray:
     return np.clip(np.asarray(omega, dtype=float), p.omega_min_rad_s, p.omega_max_rad_s)
 
 
-_MIXER_INV_CACHE: dict[QuadParams, np.ndarray] = {}
+# Keyed by id() with the params kept alive beside it: hashing a 13-field dataclass on every
+# call of the attitude loop cost ~10 us, more than the inverse itself.
+_MIXER_INV_CACHE: dict[int, tuple[QuadParams, np.ndarray]] = {}
 
 
 def rotor_speeds_from_wrench(thrust_n: float, tau_flu_nm: Any, p: QuadParams) -> tuple[np.ndarray, bool]:
@@ -84,9 +86,10 @@ def rotor_speeds_from_wrench(thrust_n: float, tau_flu_nm: Any, p: QuadParams) ->
 
     Returns the speeds and whether any rotor saturated (so the wrench is not exact).
     """
-    minv = _MIXER_INV_CACHE.get(p)
-    if minv is None:
-        minv = _MIXER_INV_CACHE.setdefault(p, np.linalg.inv(mixer_matrix(p)))
+    entry = _MIXER_INV_CACHE.get(id(p))
+    if entry is None or entry[0] is not p:
+        entry = _MIXER_INV_CACHE[id(p)] = (p, np.linalg.inv(mixer_matrix(p)))
+    minv = entry[1]
     sq = minv @ np.array([thrust_n, tau_flu_nm[0], tau_flu_nm[1], tau_flu_nm[2]], dtype=float)
     lo, hi = p.omega_min_rad_s**2, p.omega_max_rad_s**2
     saturated = bool(np.any(sq < lo - 1e-9) or np.any(sq > hi + 1e-9))
