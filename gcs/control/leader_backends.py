@@ -140,7 +140,7 @@ class GaussNewtonOsqp:
         assert P.nnz == Px.size and A.nnz == Ax.size  # no entry merged or dropped
         self._prob = osqp.OSQP()
         self._prob.setup(P, self._q, A, self._l, self._u, verbose=False, eps_abs=cfg.qp_eps,
-                         eps_rel=cfg.qp_eps, max_iter=cfg.qp_max_iter, polish=True,
+                         eps_rel=cfg.qp_eps, max_iter=cfg.qp_max_iter, polishing=True,
                          warm_starting=True)
         self._x_zero = np.zeros(nu + n)
 
@@ -173,9 +173,9 @@ class GaussNewtonOsqp:
         for _ in range(self._cfg.line_search_steps):
             trial = np.clip(U + alpha * du, self._lo, self._hi)
             if self._m.merit(x0, y_ref, trial) <= m0:
-                return trial, alpha * du
+                return trial, alpha * du, True
             alpha *= 0.5
-        return np.clip(U + alpha * du, self._lo, self._hi), alpha * du
+        return np.clip(U + alpha * du, self._lo, self._hi), alpha * du, False
 
     def solve(self, x0: np.ndarray, y_ref: np.ndarray, guess: np.ndarray, cold: bool) -> BackendOut:
         """Gauss-Newton iterations from ``guess``; RTI does one, except on a ``cold`` start.
@@ -188,7 +188,7 @@ class GaussNewtonOsqp:
         U = guess.reshape(-1).copy()
         rti = self._rti and not cold
         n_iter = min(cfg.max_iter, 1) if rti else cfg.max_iter
-        t_s, qp_it, done = 0.0, 0, 0
+        t_s, qp_it, done, inexact = 0.0, 0, 0, False
         status = S.FAILED if n_iter == 0 else S.NOT_CONVERGED
         for _ in range(n_iter):
             Px, g, Ax, lo, up = self._qp_data(x0, y_ref, U)
@@ -201,15 +201,24 @@ class GaussNewtonOsqp:
             t_s += float(res.info.run_time)
             qp_it += int(res.info.iter)
             st = res.info.status_val
-            if st not in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE):
+            solved = st in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+            if not solved and st is not osqp.SolverStatus.OSQP_MAX_ITER_REACHED:
                 infeasible = st in (osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE,
                                     osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE)
                 return BackendOut(None, S.INFEASIBLE if infeasible else S.FAILED, done, t_s, qp_it)
             du = self._su * res.x[:nu]
-            U, du = self._line_search(x0, y_ref, U, du)
+            if not np.all(np.isfinite(du)):
+                return BackendOut(None, S.FAILED, done, t_s, qp_it)
+            U, du, decreased = self._line_search(x0, y_ref, U, du)
+            if not solved:
+                # ADMM ran out of iterations: its iterate is still a usable (inexact) step if
+                # it lowers the nonlinear merit; the result then says NOT_CONVERGED.
+                if not decreased:
+                    return BackendOut(None, S.FAILED, done, t_s, qp_it)
+                inexact = True
             done += 1
             if rti or float(np.max(np.abs(du))) < cfg.sqp_tol_rad_s:
-                status = S.SOLVED
+                status = S.NOT_CONVERGED if inexact else S.SOLVED
                 break
         plan = U.reshape(cfg.horizon, NU) if done else None
         return BackendOut(plan, status, done, t_s, qp_it)

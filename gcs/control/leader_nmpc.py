@@ -44,7 +44,8 @@ from gcs.control.casadi_model import NU, NX, NY, Discretisation
 from vehicles.params import QuadParams
 
 __all__ = ["LeaderScheme", "LeaderMpcStatus", "Fallback", "LeaderMpcConfig", "LeaderMpcResult",
-           "LeaderMpc", "Discretisation", "available_schemes"]
+           "LeaderMpc", "Discretisation", "available_schemes", "ClosedLoopRun", "run_closed_loop",
+           "benchmark_schemes", "time_to_track"]
 
 _log = logging.getLogger(__name__)
 
@@ -246,3 +247,98 @@ class LeaderMpc:
         if not np.all(np.isfinite(arr)):
             raise ValueError(f"{name} must be finite, got {arr}")
         return arr.copy()
+
+
+# --- closed-loop runs and the scheme benchmark (pure: the caller injects the clock) ---------
+
+
+@dataclass(frozen=True)
+class ClosedLoopRun:
+    """A leader flown by P1 on the paper-model plant; arrays are per control sample k = 1..K."""
+
+    scheme: LeaderScheme
+    t_s: np.ndarray  # (K,) time at the end of each sample
+    error_m: np.ndarray  # (K,) |p - p_r| at t_s
+    u_rad_s: np.ndarray  # (K, 4) applied rotor speeds
+    z_min_m: float  # lowest height over all physics steps
+    iterations: np.ndarray  # (K,)
+    fallbacks: int  # solves that needed a fallback
+    solve_s: np.ndarray  # (K,) wall time of each solve (empty without a timer)
+
+    @property
+    def time_to_track_s(self) -> float | None:
+        """First time after which the error stays below 0.1 m to the end (DESIGN.md section 7)."""
+        return time_to_track(self.t_s, self.error_m, 0.1)
+
+    def solve_ms(self) -> dict[str, float]:
+        ms = 1e3 * self.solve_s
+        if ms.size == 0:
+            return {}
+        return {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)), "max": float(ms.max())}
+
+
+def time_to_track(t_s: np.ndarray, error_m: np.ndarray, threshold_m: float) -> float | None:
+    """First time after which ``error_m`` stays below ``threshold_m`` (None if it never does)."""
+    above = np.nonzero(np.asarray(error_m) >= threshold_m)[0]
+    if above.size == 0:
+        return 0.0
+    if above[-1] + 1 >= len(t_s):
+        return None
+    return float(t_s[above[-1] + 1])
+
+
+def run_closed_loop(mpc: LeaderMpc, reference, x0: np.ndarray, duration_s: float, *,
+                    plant_dt_s: float = 0.004, timer=None) -> ClosedLoopRun:
+    """Fly the leader: solve P1 each sample, hold u for T on a paper-model ``Plant`` at 1/plant_dt_s.
+
+    ``reference`` needs ``stacked(t0_s, sample_s, horizon) -> (N+1, 6)`` and ``sample(t_s).p_enu_m`` (see
+    :mod:`gcs.control.references`); ``timer`` (e.g. ``time.perf_counter``) times each solve.
+    """
+    from vehicles.dynamics import DynamicsModel
+    from vehicles.plant import Plant
+
+    cfg = mpc.config
+    substeps = int(round(cfg.sample_s / plant_dt_s))
+    if substeps < 1 or abs(substeps * plant_dt_s - cfg.sample_s) > 1e-9:
+        raise ValueError(f"plant_dt_s {plant_dt_s} must divide the sample {cfg.sample_s}")
+    x0 = LeaderMpc._check(x0, (NX,), "x0")
+    plant = Plant(mpc.params, DynamicsModel.PAPER, x0.copy(), on_ground=x0[2] <= 0.0)
+    k_max = int(round(duration_s / cfg.sample_s))
+    t, err, us, its, walls = [], [], [], [], []
+    z_min, fallbacks = float(x0[2]), 0
+    for k in range(k_max):
+        y_ref = reference.stacked(k * cfg.sample_s, cfg.sample_s, cfg.horizon)
+        t0 = timer() if timer else 0.0
+        res = mpc.solve(plant.x, y_ref)
+        if timer:
+            walls.append(timer() - t0)
+        for _ in range(substeps):
+            plant.step(res.u_rad_s, plant_dt_s)
+            z_min = min(z_min, float(plant.x[2]))
+        t_end = (k + 1) * cfg.sample_s
+        p_ref = np.asarray(reference.sample(t_end).p_enu_m, dtype=float)
+        t.append(t_end)
+        err.append(float(np.linalg.norm(plant.x[:3] - p_ref)))
+        us.append(res.u_rad_s)
+        its.append(res.iterations)
+        fallbacks += res.fallback is not None
+    return ClosedLoopRun(cfg.scheme, np.array(t), np.array(err), np.array(us).reshape(-1, NU), z_min,
+                         np.array(its), fallbacks, np.array(walls))
+
+
+def benchmark_schemes(params: QuadParams, timer, reference, x0: np.ndarray, *,
+                      duration_s: float = 30.0, schemes: tuple[LeaderScheme, ...] | None = None,
+                      base: LeaderMpcConfig = LeaderMpcConfig()) -> dict[LeaderScheme, ClosedLoopRun]:
+    """One closed-loop run per scheme (default: every available one), each solve timed by ``timer``.
+
+    For ``mavswarm bench``: ``benchmark_schemes(PAPER_QUAD, time.perf_counter, LineReference(),
+    x0)`` and read ``run.solve_ms()``, ``run.iterations``, ``run.fallbacks``,
+    ``run.error_m[-1]`` and ``run.time_to_track_s``. Construction (and compiling) is not timed.
+    """
+    from dataclasses import replace
+
+    out = {}
+    for scheme in schemes or available_schemes():
+        mpc = LeaderMpc(params, replace(base, scheme=scheme))
+        out[scheme] = run_closed_loop(mpc, reference, x0, duration_s, timer=timer)
+    return out
