@@ -23,7 +23,7 @@ def time_to_converge(t_s: np.ndarray, error: np.ndarray, below: float = CONVERGE
     if len(t_s) == 0 or not error[-1] < below:
         return None
     above = np.nonzero(~(error < below))[0]
-    return float(t_s[0] if len(above) == 0 else t_s[min(above[-1] + 1, len(t_s) - 1)])
+    return round(float(t_s[0] if len(above) == 0 else t_s[min(above[-1] + 1, len(t_s) - 1)]), 6)
 
 
 def summary_ms(values_ms: np.ndarray) -> dict[str, float | None]:

@@ -118,13 +118,36 @@ def _add_sitl(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(_run="sitl.launcher:run")
 
 
+def _add_simulate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("simulate", help="fly a scenario offline in lock-step and draw its figures",
+                       description="Run the leader's P1 and the followers' P2/P3 with the vehicles' "
+                       "onboard P4 in one deterministic process (no sockets). Writes run.csv, "
+                       "metrics.json and figures/*.png into --out.")
+    p.add_argument("--scenario", default="line",
+                   help="line (Example One), spiral (Example Two), or a scenario TOML file")
+    p.add_argument("--info", choices=["full", "limited"], default="full",
+                   help="full = Problem P2 (whole plans shared), limited = P3 (state + first input)")
+    p.add_argument("--duration", type=_positive_float, default=None, metavar="S",
+                   help="simulated seconds (default: the scenario's)")
+    p.add_argument("--followers", type=_int_range(1, 100), default=None, metavar="N",
+                   help="replace the scenario's followers by N in a V with follower-follower edges")
+    p.add_argument("--model", choices=["paper", "rigid-body"], default="paper", help="dynamics model")
+    p.add_argument("--leader-scheme", choices=["rti-osqp", "sqp-osqp", "ipopt", "fatrop"],
+                   default="rti-osqp", help="how P1 is solved (default rti-osqp)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_common(p)
+    p.set_defaults(_run="sitl.simulate:run")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="mavswarm",
         description="MAVLink SITL ground-control service for quadrotor swarms "
         "(leader-follower distributed MPC).")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for add in (_add_vehicle, _add_sitl):
+    for add in (_add_vehicle, _add_sitl, _add_simulate):
         add(sub)
     return parser
 

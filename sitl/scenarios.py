@@ -1,7 +1,8 @@
 """Where the vehicles of a swarm start: the paper's examples, a grid, or a TOML file.
 
-For now a scenario is only its initial positions (``VehicleStart`` per vehicle); the
-references and formation offsets of the paper's examples will be added here as data too.
+A scenario's starts (``VehicleStart`` per vehicle) are all ``mavswarm sitl`` needs; a whole
+:class:`Scenario` adds the leader's reference and the formation (``mavswarm simulate`` and
+the formation service fly it).
 
 Initial positions come from the paper, section 5 (with the errata's reading of
 Example Two: the leader's state is the 12-state ``[4, 0, ..., 0]``). Agent 1 is the
@@ -24,6 +25,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
+from gcs.control.formation import Formation, FormationEdge, paper_formation, v_formation
+from gcs.control.references import (FigureEightReference, HoverReference, LineReference, Reference,
+                                    SpiralReference, WaypointReference)
 from sitl.ports import MAX_SYSID
 
 __all__ = [
@@ -33,6 +37,10 @@ __all__ = [
     "grid_starts",
     "load_starts_toml",
     "resolve_starts",
+    "Scenario",
+    "builtin_scenario",
+    "load_scenario",
+    "resolve_scenario",
 ]
 
 
@@ -105,6 +113,8 @@ def grid_starts(n_vehicles: int, spacing_m: float) -> tuple[VehicleStart, ...]:
 
 
 _VEHICLE_KEYS = frozenset({"sysid", "position", "yaw_deg"})
+# A starts file may be a whole scenario file (see load_scenario); `sitl` reads only the starts.
+_SCENARIO_KEYS = frozenset({"vehicle", "name", "duration_s", "reference", "edge"})
 
 
 def _start_from_table(table: Any, where: str) -> VehicleStart:
@@ -147,9 +157,9 @@ def load_starts_toml(path: str | Path) -> tuple[VehicleStart, ...]:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{path}: not valid TOML: {exc}") from None
-    unknown = sorted(set(doc) - {"vehicle"})
+    unknown = sorted(set(doc) - _SCENARIO_KEYS)
     if unknown:
-        raise ValueError(f"{path}: unknown top-level key(s) {unknown}; expected [[vehicle]] tables")
+        raise ValueError(f"{path}: unknown top-level key(s) {unknown}; allowed: {sorted(_SCENARIO_KEYS)}")
     tables = doc.get("vehicle")
     if not isinstance(tables, list) or not tables:
         raise ValueError(f"{path}: no vehicles: expected at least one [[vehicle]] table")
@@ -183,3 +193,150 @@ def resolve_starts(scenario: str | None, n_vehicles: int | None,
         raise ValueError(f"scenario {scenario!r} defines {len(starts)} vehicles, "
                          f"but --vehicles {n_vehicles} was given")
     return starts
+
+
+# --- whole scenarios: reference, formation, starts ------------------------------------------
+
+_REFERENCE_KINDS = {
+    "line": LineReference, "spiral": SpiralReference, "hover": HoverReference,
+    "figure8": FigureEightReference, "waypoints": WaypointReference,
+}
+_EDGE_KEYS = frozenset({"follower", "neighbour", "offset"})
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Everything one formation flight needs, as data: where the vehicles start, what the
+    leader tracks, and the followers' offsets (``p_i = p_j + d_ij``, ERRATA.md)."""
+
+    name: str
+    reference: Reference
+    formation: Formation
+    starts: tuple[VehicleStart, ...]
+    duration_s: float = 30.0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.reference, Reference):
+            raise ValueError(f"scenario {self.name!r}: reference must be a Reference")
+        if not (isinstance(self.duration_s, (int, float)) and math.isfinite(self.duration_s)
+                and self.duration_s > 0.0):
+            raise ValueError(f"scenario {self.name!r}: duration_s must be > 0, got {self.duration_s!r}")
+        ids = sorted(s.sysid for s in self.starts)
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"scenario {self.name!r}: repeated sysids among the starts {ids}")
+        if ids != sorted(self.formation.agents):
+            raise ValueError(f"scenario {self.name!r}: starts {ids} and formation agents "
+                             f"{sorted(self.formation.agents)} differ")
+        object.__setattr__(self, "starts", tuple(sorted(self.starts, key=lambda s: s.sysid)))
+
+    @property
+    def leader(self) -> int:
+        return self.formation.leader
+
+    def start_of(self, sysid: int) -> VehicleStart:
+        return next(s for s in self.starts if s.sysid == sysid)
+
+    def with_followers(self, n_followers: int, spacing_m: float = 2.0) -> "Scenario":
+        """The same reference with ``n_followers`` followers in a V with follower-follower
+        edges (:func:`gcs.control.formation.v_formation`), starting on the ground behind the
+        leader on a grid ``spacing_m`` apart."""
+        formation = v_formation(n_followers, spacing_m=spacing_m, leader=self.leader)
+        lead = self.start_of(self.leader)
+        cols = math.ceil(math.sqrt(n_followers))
+        starts = [lead]
+        for k, sysid in enumerate(formation.followers):
+            row, col = divmod(k, cols)
+            starts.append(VehicleStart(sysid, (lead.p_enu_m[0] + (col - (cols - 1) / 2) * spacing_m,
+                                               lead.p_enu_m[1] - (row + 1) * spacing_m, 0.0)))
+        return Scenario(f"{self.name}-{n_followers}f", self.reference, formation, tuple(starts),
+                        self.duration_s)
+
+
+def builtin_scenario(name: ScenarioName | str) -> Scenario:
+    """The paper's Example One (``line``, eq. (27)) and Example Two (``spiral``, eq. (28))."""
+    which = ScenarioName(name)
+    ref: Reference = LineReference() if which is ScenarioName.LINE else SpiralReference()
+    return Scenario(which.value, ref, paper_formation(), scenario_starts(which), 30.0 if which is ScenarioName.LINE else 40.0)
+
+
+def _reference_from_table(table: Any, where: str) -> Reference:
+    if not isinstance(table, dict) or "kind" not in table:
+        raise ValueError(f"{where}: [reference] needs kind = one of {sorted(_REFERENCE_KINDS)}")
+    kind = table["kind"]
+    cls = _REFERENCE_KINDS.get(kind)
+    if cls is None:
+        raise ValueError(f"{where}: unknown reference kind {kind!r}; expected one of {sorted(_REFERENCE_KINDS)}")
+    fields = {k: v for k, v in table.items() if k != "kind"}
+    allowed = set(cls.__dataclass_fields__)
+    unknown = sorted(set(fields) - allowed)
+    if unknown:
+        raise ValueError(f"{where}: reference {kind!r} has no field(s) {unknown}; allowed: {sorted(allowed)}")
+    for k, v in fields.items():
+        if isinstance(v, list):
+            fields[k] = tuple(tuple(e) if isinstance(e, list) else e for e in v)
+    try:
+        return cls(**fields)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{where}: bad reference {kind!r}: {exc}") from None
+
+
+def _edges_from_tables(tables: Any, where: str) -> tuple[FormationEdge, ...]:
+    if not isinstance(tables, list) or not tables:
+        raise ValueError(f"{where}: expected [[edge]] tables (follower, neighbour, offset)")
+    edges = []
+    for i, t in enumerate(tables):
+        w = f"{where}: edge #{i + 1}"
+        if not isinstance(t, dict) or set(t) != _EDGE_KEYS:
+            raise ValueError(f"{w}: needs exactly the keys {sorted(_EDGE_KEYS)}")
+        try:
+            edges.append(FormationEdge(t["follower"], t["neighbour"], tuple(t["offset"])))
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{w}: {exc}") from None
+    return tuple(edges)
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """A whole scenario from TOML: [[vehicle]] starts (as for ``mavswarm sitl``) plus::
+
+        name = "my-swarm"          # optional (default: the file name)
+        duration_s = 30.0          # optional
+        [reference]
+        kind = "spiral"            # line | spiral | hover | figure8 | waypoints
+        radius_m = 6.0             # any field of that reference (see gcs.control.references)
+        [[edge]]
+        follower = 2               # follower i keeps p_i = p_j + offset
+        neighbour = 1              # j (1 = the leader)
+        offset = [2.0, 0.0, 2.0]   # d_ij, m, ENU
+
+    Every problem is a ValueError naming the file and the entry.
+    """
+    path = Path(path)
+    starts = load_starts_toml(path)
+    doc = tomllib.loads(path.read_text(encoding="utf-8"))
+    where = str(path)
+    if "reference" not in doc:
+        raise ValueError(f"{where}: a scenario needs a [reference] table")
+    reference = _reference_from_table(doc["reference"], where)
+    edges = _edges_from_tables(doc.get("edge"), where)
+    try:
+        formation = Formation(agents=tuple(s.sysid for s in starts), edges=edges)
+    except ValueError as exc:
+        raise ValueError(f"{where}: {exc}") from None
+    name = doc.get("name", path.stem)
+    duration = doc.get("duration_s", 30.0)
+    if not isinstance(name, str) or isinstance(duration, bool) or not isinstance(duration, (int, float)):
+        raise ValueError(f"{where}: name must be a string and duration_s a number")
+    try:
+        return Scenario(name, reference, formation, starts, float(duration))
+    except ValueError as exc:
+        raise ValueError(f"{where}: {exc}") from None
+
+
+def resolve_scenario(name_or_path: str) -> Scenario:
+    """A built-in scenario by name, or a scenario file."""
+    names = [s.value for s in ScenarioName]
+    if name_or_path in names:
+        return builtin_scenario(name_or_path)
+    if name_or_path.endswith(".toml") or Path(name_or_path).exists():
+        return load_scenario(name_or_path)
+    raise ValueError(f"unknown scenario {name_or_path!r}: expected one of {names} or a .toml file")
