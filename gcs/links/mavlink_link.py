@@ -28,6 +28,7 @@ import select
 import socket
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
@@ -62,7 +63,7 @@ class LinkTimeout(LinkError, TimeoutError):
 
 
 class LinkLost(LinkError):
-    """The vehicle was connected and has fallen silent (no HEARTBEAT for ``lost_after_s``)."""
+    """The vehicle was connected and has fallen silent (see ``LinkConfig.lost_after_s``)."""
 
 
 class LinkClosed(LinkError):
@@ -85,6 +86,10 @@ class CommandTimeout(LinkError, TimeoutError):
         super().__init__(f"{_enum_name('MAV_CMD', command)}: no COMMAND_ACK after {attempts} tries")
 
 
+def _text(raw: bytes | str) -> str:
+    return (raw.decode("utf-8", "replace") if isinstance(raw, (bytes, bytearray)) else str(raw)).rstrip("\x00")
+
+
 def _enum_name(enum: str, value: int) -> str:
     entry = mav.enums.get(enum, {}).get(int(value))
     return entry.name if entry is not None else f"{enum}({value})"
@@ -97,8 +102,12 @@ class LinkConfig:
     own_sysid: int = 255
     own_compid: int = mav.MAV_COMP_ID_MISSIONPLANNER
     vehicle_compid: int = 1
-    heartbeat_period_s: float = 1.0
+    # Our HEARTBEAT every this many of the VEHICLE's simulated seconds (its GCS-lost failsafe
+    # counts sim time, so at a speed-up of 4 we send at 4 Hz wall), with the measured rate.
+    heartbeat_period_sim_s: float = 1.0
     timesync_period_s: float = 1.0
+    # Lost after this many wall seconds without its HEARTBEAT, and at least 2.5 of its
+    # (1 Hz sim) heartbeat periods, so a slower-than-real-time swarm is not called lost.
     lost_after_s: float = 2.0
     command_timeout_s: float = 0.5
     command_tries: int = 3
@@ -111,7 +120,7 @@ class LinkConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 255:
                 raise ValueError(f"LinkConfig.{name} must be an integer in 1..255, got {v!r}")
-        for name in ("heartbeat_period_s", "timesync_period_s", "lost_after_s", "command_timeout_s",
+        for name in ("heartbeat_period_sim_s", "timesync_period_s", "lost_after_s", "command_timeout_s",
                      "in_progress_timeout_s", "sim_rate_hint"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0.0:
@@ -120,8 +129,6 @@ class LinkConfig:
             raise ValueError(f"LinkConfig.command_tries must be an integer >= 1, got {self.command_tries!r}")
         if not isinstance(self.timesync_window, int) or self.timesync_window < 1:
             raise ValueError(f"LinkConfig.timesync_window must be an integer >= 1, got {self.timesync_window!r}")
-        if self.lost_after_s <= self.heartbeat_period_s:
-            raise ValueError("LinkConfig.lost_after_s must exceed heartbeat_period_s")
 
 
 @dataclass(frozen=True)
@@ -169,6 +176,8 @@ class MavlinkLink:
         self.tx_counts: dict[str, int] = {}
         self.rx_counts: dict[str, int] = {}
         self.command_retries = 0
+        self.statustexts: deque[tuple[float, int, str]] = deque(maxlen=50)  # (wall s, MAV_SEVERITY, text)
+        self._latest: dict[str, mav.MAVLink_message] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"mavlink-link-{sysid}", daemon=True)
         self._thread.start()
@@ -229,11 +238,28 @@ class MavlinkLink:
         assert snap is not None
         return snap
 
+    def last_message(self, name: str) -> mav.MAVLink_message | None:
+        """The latest raw message of a type from the vehicle (e.g. "SYS_STATUS"), for diagnostics."""
+        with self._cond:
+            return self._latest.get(name)
+
     @property
     def rtt_s(self) -> float | None:
         """Median TIMESYNC round-trip time over the last few exchanges (None before one)."""
         with self._cond:
             return self._clock.rtt_s
+
+    @property
+    def timesync_count(self) -> int:
+        """TIMESYNC exchanges in the estimator's window (0 until the vehicle has answered)."""
+        with self._cond:
+            return self._clock.count
+
+    @property
+    def sim_rate(self) -> float:
+        """Measured sim seconds per wall second (the vehicles' speed-up; the hint until measured)."""
+        with self._cond:
+            return self._clock.rate
 
     def sim_time_now_estimate(self) -> float | None:
         """The vehicle's simulated time now (s), from TIMESYNC (None before the first answer)."""
@@ -311,16 +337,17 @@ class MavlinkLink:
     def takeoff(self, altitude_m: float) -> CommandAck:
         """MAV_CMD_NAV_TAKEOFF to ``altitude_m`` above home, yaw unchanged (param4 NaN).
 
-        param7 is an AMSL altitude (as in PX4), so the link adds the home altitude it has
-        seen in HOME_POSITION / GLOBAL_POSITION_INT; without one it raises LinkError.
+        param7 is an AMSL altitude (as in PX4), so the link adds the home altitude seen in
+        HOME_POSITION / GLOBAL_POSITION_INT, waiting for one as long as a command would
+        (LinkTimeout if none comes).
         """
         if not isinstance(altitude_m, (int, float)) or not math.isfinite(altitude_m) or altitude_m <= 0.0:
             raise ValueError(f"takeoff altitude must be a finite number > 0 m, got {altitude_m!r}")
+        self._wait(lambda: self._telemetry.home_amsl_m is not None,
+                   self.config.command_timeout_s * self.config.command_tries,
+                   f"no home altitude (HOME_POSITION / GLOBAL_POSITION_INT) from vehicle {self.sysid}")
         with self._cond:
             home_amsl_m = self._telemetry.home_amsl_m
-        if home_amsl_m is None:
-            raise LinkError(f"vehicle {self.sysid}: home altitude unknown (no HOME_POSITION or "
-                            "GLOBAL_POSITION_INT yet), cannot form NAV_TAKEOFF's AMSL altitude")
         return self.command_long(mav.MAV_CMD_NAV_TAKEOFF, [0.0, 0.0, 0.0, math.nan, math.nan, math.nan,
                                                            home_amsl_m + float(altitude_m)])
 
@@ -385,7 +412,7 @@ class MavlinkLink:
         if self._closed:
             raise LinkClosed(f"link to vehicle {self.sysid} is closed")
         if lost_raises and self._ever_connected and not self._connected:
-            raise LinkLost(f"vehicle {self.sysid}: no HEARTBEAT for more than {self.config.lost_after_s} s")
+            raise LinkLost(f"vehicle {self.sysid}: no HEARTBEAT for more than {self._lost_after_s():.1f} s")
 
     def _wait(self, ready: Callable[[], bool], timeout_s: float, what: str, lost_raises: bool = True) -> None:
         if not isinstance(timeout_s, (int, float)) or not timeout_s >= 0.0:
@@ -401,20 +428,24 @@ class MavlinkLink:
 
     def _run(self) -> None:
         """The receive thread: read, send heartbeat/timesync when due, watch liveness."""
-        next_hb = next_ts = time.monotonic()
+        last_hb = -math.inf
+        next_ts = time.monotonic()
         while not self._stop.is_set():
             now = time.monotonic()
+            # Re-planned every pass: once the sim rate is measured the period shrinks at once.
+            next_hb = last_hb + max(0.02, self.config.heartbeat_period_sim_s / self._clock.rate)
             if now >= next_hb:
                 self._send(self._tx.heartbeat_encode(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0,
                                                      mav.MAV_STATE_ACTIVE))
-                next_hb = now + self.config.heartbeat_period_s
+                last_hb = now
+                next_hb = now + max(0.02, self.config.heartbeat_period_sim_s / self._clock.rate)
             if now >= next_ts:
                 self._send_timesync(now)
                 next_ts = now + self.config.timesync_period_s
             self._check_liveness(now)
             wake = min(next_hb, next_ts)
             if self._connected:  # also wake when the vehicle would count as lost
-                wake = min(wake, self._last_hb_wall_s + self.config.lost_after_s)
+                wake = min(wake, self._last_hb_wall_s + self._lost_after_s())
             timeout = max(0.0, wake - now)
             try:
                 readable, _, _ = select.select([self._sock], [], [], min(timeout, 0.5) + 1e-3)
@@ -456,8 +487,15 @@ class MavlinkLink:
                     self._acks[msg.command] = msg
             elif name == "TIMESYNC":
                 self._on_timesync(msg, now)
-            self._telemetry.update(msg, now)
+            elif name == "STATUSTEXT":
+                self.statustexts.append((now, int(msg.severity), _text(msg.text)))
+            self._latest[name] = msg
+            if self._telemetry.update(msg, now) and name == "LOCAL_POSITION_NED":
+                self._clock.add_stamp(now, msg.time_boot_ms / 1000.0)
             self._cond.notify_all()
+        if name == "STATUSTEXT":
+            level = logging.WARNING if msg.severity <= mav.MAV_SEVERITY_WARNING else logging.INFO
+            log.log(level, "vehicle %d says: %s", self.sysid, _text(msg.text))
         if became_connected:
             log.info("vehicle %d connected (from %s:%d)", self.sysid, *self._vehicle_addr)
             self._notify(True)
@@ -479,9 +517,13 @@ class MavlinkLink:
             return
         self._clock.add(msg.ts1 / 1e9, msg.tc1 / 1e9, time.monotonic_ns() / 1e9)
 
+    def _lost_after_s(self) -> float:
+        """Wall seconds of heartbeat silence that make the vehicle lost (call with _cond held)."""
+        return max(self.config.lost_after_s, 2.5 / self._clock.rate)
+
     def _check_liveness(self, now: float) -> None:
         with self._cond:
-            lost = self._connected and now - self._last_hb_wall_s > self.config.lost_after_s
+            lost = self._connected and now - self._last_hb_wall_s > self._lost_after_s()
             if lost:
                 self._connected = False
                 self._cond.notify_all()

@@ -205,27 +205,41 @@ class SimClockEstimator:
     """Round-trip time and the map from our clock to the vehicle's simulated clock.
 
     Each TIMESYNC exchange gives (our send time t1, the vehicle's sim time tc, our receive
-    time t4). Assuming a symmetric path, the vehicle stamped tc at our time (t1 + t4) / 2.
-    The sim clock runs ``rate`` times faster than ours (the speed-up); the rate is fitted
-    by least squares over the window once it spans ``min_fit_span_s`` of our time (before
-    that the configured hint is used), and the offset is the median over the window, so a
-    single delayed answer does not move the estimate.
+    time t4). Assuming a symmetric path, the vehicle stamped tc at our time (t1 + t4) / 2;
+    the offset is the median over the last few exchanges, so one delayed answer does not
+    move it. The sim clock runs ``rate`` times faster than ours (the speed-up). TIMESYNC
+    alone (1 Hz) would need seconds to fit that, so the rate comes from the telemetry
+    stamps (50 Hz of sim-time stamps against their receive times, slope over up to
+    ``rate_window_s``) once they span ``min_rate_span_s``; before that, from TIMESYNC
+    exchanges spanning as much, and before that the configured hint.
     """
 
-    def __init__(self, window: int = 8, rate_hint: float = 1.0, min_fit_span_s: float = 2.0) -> None:
+    def __init__(self, window: int = 8, rate_hint: float = 1.0, min_rate_span_s: float = 0.5,
+                 rate_window_s: float = 5.0) -> None:
         if window < 1 or not (math.isfinite(rate_hint) and rate_hint > 0.0):
             raise ValueError(f"SimClockEstimator needs window >= 1 and rate_hint > 0, got {window}, {rate_hint}")
         self._samples: deque[tuple[float, float, float]] = deque(maxlen=window)  # (mid_s, sim_s, rtt_s)
+        self._stamps: deque[tuple[float, float]] = deque()  # (local_s, sim_s), thinned to 10 Hz
         self._rate_hint = rate_hint
-        self._min_fit_span_s = min_fit_span_s
+        self._min_span_s = min_rate_span_s
+        self._rate_window_s = rate_window_s
 
     def add(self, t_send_s: float, sim_s: float, t_recv_s: float) -> float:
-        """Add one exchange; returns its round-trip time (s). Raises on a reversed pair."""
+        """Add one TIMESYNC exchange; returns its round-trip time (s)."""
         rtt = t_recv_s - t_send_s
         if rtt < 0.0 or not math.isfinite(sim_s):
             raise ValueError(f"bad TIMESYNC sample: rtt {rtt!r} s, sim {sim_s!r} s")
         self._samples.append(((t_send_s + t_recv_s) / 2.0, sim_s, rtt))
         return rtt
+
+    def add_stamp(self, t_local_s: float, sim_s: float) -> None:
+        """A telemetry sample's sim-time stamp and our receive time (for the rate)."""
+        st = self._stamps
+        if st and (sim_s <= st[-1][1] or t_local_s - st[-1][0] < 0.1):
+            return
+        st.append((t_local_s, sim_s))
+        while len(st) > 2 and t_local_s - st[1][0] >= self._rate_window_s:
+            st.popleft()
 
     @property
     def count(self) -> int:
@@ -238,18 +252,17 @@ class SimClockEstimator:
 
     @property
     def rate(self) -> float:
-        """Sim seconds per second of our clock (the speed-up), fitted or the hint."""
-        if len(self._samples) >= 3:
-            mids = np.array([s[0] for s in self._samples])
-            if mids[-1] - mids[0] >= self._min_fit_span_s:
-                sims = np.array([s[1] for s in self._samples])
-                slope = float(np.polyfit(mids - mids[0], sims, 1)[0])
-                if math.isfinite(slope) and slope > 0.0:
-                    return slope
+        """Sim seconds per second of our clock (the speed-up): measured, else the hint."""
+        st = self._stamps
+        if len(st) >= 2 and st[-1][0] - st[0][0] >= self._min_span_s:
+            return (st[-1][1] - st[0][1]) / (st[-1][0] - st[0][0])
+        ts = self._samples
+        if len(ts) >= 2 and ts[-1][0] - ts[0][0] >= self._min_span_s:
+            return (ts[-1][1] - ts[0][1]) / (ts[-1][0] - ts[0][0])
         return self._rate_hint
 
     def sim_time_at(self, t_local_s: float) -> float | None:
-        """The vehicle's simulated time (s) at our time ``t_local_s`` (None without samples)."""
+        """The vehicle's simulated time (s) at our time ``t_local_s`` (None without TIMESYNC)."""
         if not self._samples:
             return None
         rate = self.rate
