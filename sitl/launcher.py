@@ -371,8 +371,15 @@ class Swarm:
                         on_ready(sysid, self._ports[sysid], self._ready[sysid])
         return self.ready
 
-    def stop(self, timeout_s: float = 5.0) -> dict[int, int]:
-        """SIGTERM every live child, wait up to ``timeout_s``, SIGKILL the rest; sysid -> code."""
+    def stop(self, timeout_s: float | None = None) -> dict[int, int]:
+        """SIGTERM every live child, wait up to ``timeout_s``, SIGKILL the rest; sysid -> code.
+
+        The default deadline grows with N (5 s + 0.5 s per vehicle): each vehicle spends a
+        few hundred ms of CPU tearing down its interpreter, and N of them on a busy 2-core
+        machine need seconds before the last one is scheduled (seen at N = 25, load 16).
+        """
+        if timeout_s is None:
+            timeout_s = 5.0 + 0.5 * len(self._procs)
         for proc in self._procs.values():
             if proc.poll() is None:
                 try:

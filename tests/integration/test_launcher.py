@@ -193,6 +193,29 @@ def test_wait_ready_fails_at_once_when_a_vehicle_dies_before_its_heartbeat():
     assert all(gone(pid) for pid in pids.values())
 
 
+def test_vehicles_start_where_the_scenario_puts_them():
+    """Example One's starts arrive at the vehicles: LOCAL_POSITION_NED is (y, x, -z) of ENU."""
+    from pymavlink import mavutil
+    from sitl.scenarios import ScenarioName, scenario_starts
+
+    starts = scenario_starts(ScenarioName.LINE)
+    swarm = Swarm(SwarmConfig(starts=starts, base_port=free_base_port(3)))
+    with swarm:
+        swarm.wait_ready(READY_TIMEOUT_S)
+        for start in starts:
+            link = mavutil.mavlink_connection(f"udpout:127.0.0.1:{swarm.ports[start.sysid]}",
+                                              source_system=255, dialect="common")
+            try:
+                link.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS,
+                                        mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+                msg = link.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=30)
+            finally:
+                link.close()
+            assert msg is not None and msg.get_srcSystem() == start.sysid
+            x, y, z = start.p_enu_m
+            assert (msg.x, msg.y, msg.z) == pytest.approx((y, x, -z), abs=0.05)
+
+
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
 def test_sitl_command_stops_all_children_on_signal(sitl, signum):
     base = free_base_port(3)
@@ -201,7 +224,11 @@ def test_sitl_command_stops_all_children_on_signal(sitl, signum):
     p.children = psutil.Process(p.proc.pid).children(recursive=True)
     ready = sorted(int(line.split()[1].split("=")[1]) for line in p.lines if line.startswith("READY"))
     assert ready == [1, 2, 3]
-    assert len(p.children) >= 3
+    assert len(p.children) == 3
+    flags = [dict(a.split("=", 1) for a in c.cmdline() if a.startswith("--") and "=" in a)
+             for c in p.children]
+    assert len({f["--epoch"] for f in flags}) == 1 and {f["--speedup"] for f in flags} == {"1.0"}
+    assert sorted(int(f["--port"]) - base for f in flags) == [1, 2, 3]
     p.proc.send_signal(signum)
     assert p.proc.wait(60) == ExitCode.OK
     assert any(line.startswith(f"STOPPING on {signal.Signals(signum).name}") for line in p.rest())
