@@ -19,6 +19,7 @@ pymavlink is pure Python and packing is the dominant cost of a stream.
 
 from __future__ import annotations
 
+import enum
 import math
 import os
 from dataclasses import dataclass
@@ -40,7 +41,7 @@ from vehicles.params import QuadParams  # noqa: E402
 __all__ = [
     "mav", "COMPONENT_ID", "FORCE_ARM_MAGIC", "GeoOrigin", "DEFAULT_ORIGIN", "px4_custom_mode",
     "flight_mode_from_px4", "Snapshot", "TelemetryEncoder", "MavlinkDecoder", "STREAMABLE",
-    "Malformed", "UnknownMessage", "GcsHeartbeat", "CommandRequest", "Setpoint", "BadSetpoint",
+    "Malformed", "UnknownMessage", "GcsHeartbeat", "CommandRequest", "Setpoint", "BadSetpoint", "SetpointProblem",
     "SetInterval", "GetInterval", "TakeoffRequest", "RequestMessage", "Unsupported", "Invalid", "ParamList",
     "ParamRead", "ParamSet", "TimesyncRequest", "LegacySetMode", "MAV_RESULT_OF",
 ]
@@ -184,8 +185,17 @@ class Setpoint:
     value: Union[RotorSetpoint, AttitudeSetpoint]
 
 
+class SetpointProblem(enum.Enum):
+    """Why a setpoint was refused at the boundary (each kind is reported on its own)."""
+
+    NON_FINITE = "non-finite"
+    OUT_OF_RANGE = "out of range"
+    UNSUPPORTED = "unsupported"
+
+
 @dataclass(frozen=True, slots=True)
 class BadSetpoint:
+    problem: SetpointProblem
     reason: str
 
 
@@ -337,12 +347,12 @@ class MavlinkDecoder:
 
     def _rotor_setpoint(self, m) -> Inbound:
         if m.group_mlx != 0:
-            return BadSetpoint(f"actuator group {m.group_mlx} (only group 0: rotors)")
+            return BadSetpoint(SetpointProblem.UNSUPPORTED, f"actuator group {m.group_mlx} (only group 0: rotors)")
         c = [float(v) for v in m.controls[:4]]
         if not _finite(*c):
-            return BadSetpoint("non-finite rotor setpoint")
+            return BadSetpoint(SetpointProblem.NON_FINITE, "non-finite rotor speed")
         if not all(0.0 <= v <= 1.0 for v in c):
-            return BadSetpoint(f"rotor setpoint out of [0, 1]: {max(c, key=lambda v: abs(v - 0.5)):.3g}")
+            return BadSetpoint(SetpointProblem.OUT_OF_RANGE, f"rotor out of [0, 1]: {max(c, key=lambda v: abs(v - 0.5)):.3g}")
         w = self.params.omega_max_rad_s
         return Setpoint(RotorSetpoint(np.array([v * w for v in c])))
 
@@ -350,20 +360,20 @@ class MavlinkDecoder:
         mask = int(m.type_mask)
         if mask & (mav.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE | mav.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE
                    | _THRUST_BODY_SET):
-            return BadSetpoint(f"SET_ATTITUDE_TARGET type_mask {mask}: only attitude + thrust")
+            return BadSetpoint(SetpointProblem.UNSUPPORTED, f"SET_ATTITUDE_TARGET type_mask {mask}: only attitude + thrust")
         q = [float(v) for v in m.q]
         rates = (float(m.body_roll_rate), float(m.body_pitch_rate), float(m.body_yaw_rate))
         thrust = float(m.thrust)
         used_rates = [r for r, bit in zip(rates, _RATE_IGNORE_BITS) if not mask & bit]
         if not _finite(*q, thrust, *used_rates):
-            return BadSetpoint("non-finite attitude setpoint")
+            return BadSetpoint(SetpointProblem.NON_FINITE, "non-finite attitude setpoint")
         if any(r != 0.0 for r in used_rates):
-            return BadSetpoint("body-rate feed-forward is not supported")
+            return BadSetpoint(SetpointProblem.UNSUPPORTED, "body-rate feed-forward is not supported")
         norm = math.sqrt(sum(v * v for v in q))
         if abs(norm - 1.0) > 0.05:
-            return BadSetpoint(f"attitude quaternion norm {norm:.3g} is not 1")
+            return BadSetpoint(SetpointProblem.OUT_OF_RANGE, f"attitude quaternion norm {norm:.3g} is not 1")
         if not 0.0 <= thrust <= 1.0:
-            return BadSetpoint(f"thrust {thrust:.3g} out of [0, 1]")
+            return BadSetpoint(SetpointProblem.OUT_OF_RANGE, f"thrust {thrust:.3g} out of [0, 1]")
         q_enu_flu = frames.quat_ned_frd_to_enu_flu(q)
         return Setpoint(AttitudeSetpoint(q_enu_flu, thrust * self.params.thrust_max_n))
 

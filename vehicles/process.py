@@ -263,10 +263,10 @@ class VehicleProcess:
         c, t = self._counters, self.t_s
         if isinstance(item, mio.Malformed):
             c.malformed += 1
-            self._report("malformed", mav.MAV_SEVERITY_WARNING, f"malformed MAVLink ({c.malformed}): {item.reason}")
+            self._report("malformed", mav.MAV_SEVERITY_WARNING, f"malformed MAVLink: {item.reason} (#{c.malformed})")
         elif isinstance(item, mio.UnknownMessage):
             c.unknown += 1
-            self._report("unknown", mav.MAV_SEVERITY_WARNING, f"unknown msg id {item.msg_id} ({c.unknown})")
+            self._report("unknown", mav.MAV_SEVERITY_WARNING, f"unknown msg id {item.msg_id} (#{c.unknown})")
         elif isinstance(item, mio.GcsHeartbeat):
             self.autopilot.gcs_heartbeat(t)
         elif isinstance(item, mio.Setpoint):
@@ -277,7 +277,7 @@ class VehicleProcess:
                 c.setpoints += 1
         elif isinstance(item, mio.BadSetpoint):
             c.setpoints += 1
-            self._report("setpoint", mav.MAV_SEVERITY_ERROR, f"setpoint rejected ({c.setpoints}): {item.reason}")
+            self._report(f"setpoint:{item.problem.name}", mav.MAV_SEVERITY_ERROR, f"setpoint rejected: {item.reason} (#{c.setpoints})")
         elif isinstance(item, mio.CommandRequest):
             self._command(item)
         elif isinstance(item, mio.ParamList):
@@ -382,11 +382,13 @@ class VehicleProcess:
             return
         try:
             p.set(req.name, req.value, running=True)
-            self.autopilot.config = p.config  # the autopilot reads these fields at use
-            log.info("parameter %s = %g", req.name, p.value(req.name))
-        except ValueError as exc:
+        except ValueError as exc:  # answer with the unchanged value, then say why
             self._counters.commands += 1
+            self._send_param(req.name)
             self._report(f"param:{req.name}", mav.MAV_SEVERITY_WARNING, str(exc))
+            return
+        self.autopilot.config = p.config  # the autopilot reads these fields at use
+        log.info("parameter %s = %g", req.name, p.value(req.name))
         self._send_param(req.name)
 
 

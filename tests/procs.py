@@ -1,0 +1,136 @@
+"""Shared helpers for tests that run real ``mavswarm vehicle`` processes on loopback.
+
+- :func:`free_udp_port`: a UDP port that is free right now (bind port 0, read it back).
+- :class:`VehicleProc`: start ``python -m mavswarm vehicle ...`` and stop it by PID
+  (SIGTERM, then SIGKILL after a grace period), as a context manager, so a failing test
+  still stops it. stdout/stderr go to files (shown by :meth:`VehicleProc.logs`).
+- :func:`connect`: a pymavlink client (``udpout``) that the vehicle learns as a peer from
+  its first datagram, with a GCS identity (sysid 255).
+- :func:`wait_msg`: poll for a message with a deadline (never a sleep as readiness), sending
+  GCS heartbeats meanwhile (every 0.2 s wall) so the vehicle's GCS-lost failsafe, which
+  counts simulated seconds, stays quiet at any test speed-up.
+
+Usage::
+
+    with VehicleProc(sysid=1, speedup=4) as v:
+        gcs = connect(v.port)
+        hb = wait_msg(gcs, "HEARTBEAT")
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Callable, Sequence
+
+os.environ["MAVLINK20"] = "1"
+from pymavlink import mavutil  # noqa: E402
+from pymavlink.dialects.v20 import common as mav  # noqa: E402
+
+__all__ = ["REPO", "free_udp_port", "VehicleProc", "connect", "wait_msg", "send_heartbeat", "mav"]
+
+REPO = Path(__file__).resolve().parents[1]
+READY_TIMEOUT_S = 60.0  # generous: the machine is shared
+GCS_SYSID, GCS_COMPID = 255, 190
+
+
+def free_udp_port() -> int:
+    """A UDP port on 127.0.0.1 that is free at the time of the call."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def send_heartbeat(conn) -> None:
+    conn.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE)
+
+
+def connect(port: int, host: str = "127.0.0.1"):
+    """A pymavlink connection that sends to the vehicle (it answers to our source address)."""
+    conn = mavutil.mavlink_connection(f"udpout:{host}:{port}", source_system=GCS_SYSID,
+                                      source_component=GCS_COMPID, dialect="common")
+    send_heartbeat(conn)
+    return conn
+
+
+def wait_msg(conn, types: str | Sequence[str], timeout_s: float = 20.0,
+             cond: Callable[[object], bool] | None = None, keepalive: bool = True):
+    """The first message of ``types`` for which ``cond`` holds; AssertionError after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    next_hb = 0.0
+    wanted = [types] if isinstance(types, str) else list(types)
+    while True:
+        now = time.monotonic()
+        if now >= deadline:
+            raise AssertionError(f"no {wanted} (matching) within {timeout_s} s")
+        if keepalive and now >= next_hb:
+            send_heartbeat(conn)
+            next_hb = now + 0.2
+        m = conn.recv_match(type=wanted, blocking=True, timeout=min(0.1, deadline - now))
+        if m is not None and (cond is None or cond(m)):
+            return m
+
+
+class VehicleProc:
+    """One ``mavswarm vehicle`` subprocess; ``with`` starts it and always stops it."""
+
+    def __init__(self, sysid: int = 1, *, port: int | None = None, speedup: float = 4.0,
+                 extra: Sequence[str] = (), log_level: str = "INFO") -> None:
+        self.sysid = sysid
+        self.port = port or free_udp_port()
+        self.args = [sys.executable, "-m", "mavswarm", "vehicle", "--sysid", str(sysid), "--port", str(self.port),
+                     "--speedup", str(speedup), "--log-level", log_level, *extra]
+        self.proc: subprocess.Popen | None = None
+        self._dir = tempfile.TemporaryDirectory(prefix=f"vehicle{sysid}-")
+        self.stdout_path = Path(self._dir.name) / "stdout"
+        self.stderr_path = Path(self._dir.name) / "stderr"
+
+    @property
+    def pid(self) -> int:
+        assert self.proc is not None
+        return self.proc.pid
+
+    def start(self) -> "VehicleProc":
+        with open(self.stdout_path, "wb") as out, open(self.stderr_path, "wb") as err:
+            self.proc = subprocess.Popen(self.args, cwd=REPO, stdout=out, stderr=err, stdin=subprocess.DEVNULL)
+        return self
+
+    def wait_ready(self, conn, timeout_s: float = READY_TIMEOUT_S):
+        """Ready = a HEARTBEAT from our sysid seen (not a READY line, not a sleep)."""
+        deadline = time.monotonic() + timeout_s
+        while self.proc.poll() is None and time.monotonic() < deadline:
+            try:
+                return wait_msg(conn, "HEARTBEAT", 0.5, lambda m: m.get_srcSystem() == self.sysid)
+            except AssertionError:
+                continue
+        raise AssertionError(f"vehicle {self.sysid} not ready (rc={self.proc.poll()}):\n{self.logs()}")
+
+    def stop(self, grace_s: float = 10.0) -> int | None:
+        """SIGTERM, then SIGKILL after ``grace_s``; returns the exit code."""
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(grace_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(grace_s)
+        return self.proc.returncode
+
+    def logs(self) -> str:
+        return "".join(p.read_text(errors="replace") for p in (self.stdout_path, self.stderr_path) if p.exists())
+
+    def __enter__(self) -> "VehicleProc":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        try:
+            self.stop()
+        finally:
+            self._dir.cleanup()
