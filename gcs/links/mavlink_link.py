@@ -2,9 +2,9 @@
 
 One ``MavlinkLink`` per vehicle: its own UDP socket bound to 127.0.0.1:0, MAVLink 2 over
 pymavlink's common dialect, and ONE receive thread that blocks in ``select`` (no busy
-loop). The same thread sends our 1 Hz HEARTBEAT (so the vehicle learns our address and
-its GCS-lost failsafe stays quiet), a 1 Hz TIMESYNC, and notices when the vehicle's
-heartbeat stops. A thread per link rather than one selector for all links: 20+ threads
+loop). The same thread sends our HEARTBEAT once per second of the vehicle's SIMULATED time
+(so the vehicle learns our address and its GCS-lost failsafe, which counts sim time, stays
+quiet at any speed-up), a 1 Hz TIMESYNC, and notices when the vehicle's heartbeat stops. A thread per link rather than one selector for all links: 20+ threads
 that sleep in ``select`` cost nothing measurable, a slow callback or a burst on one link
 cannot delay another, and a link can be created and closed on its own (the service adds
 and drops vehicles at run time) without a shared loop to register with.
@@ -29,7 +29,6 @@ import socket
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import numpy as np
@@ -37,6 +36,10 @@ import numpy as np
 os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import common as mav  # noqa: E402
 
+from gcs.links.mavlink_types import (  # noqa: E402
+    CommandAck, CommandRejected, CommandTimeout, LinkClosed, LinkConfig, LinkError, LinkLost, LinkTimeout,
+    enum_name, is_real, text_of,
+)
 from gcs.links.mavlink_telemetry import (  # noqa: E402
     FlightMode, LandedState, SimClockEstimator, TelemetryStore, VehicleTelemetry, parse_flight_mode, px4_main_sub,
 )
@@ -52,93 +55,6 @@ log = logging.getLogger(__name__)
 
 _FORCE_DISARM_MAGIC = 21196.0  # MAV_CMD_COMPONENT_ARM_DISARM param2 that overrides checks
 _MAX_PACKET = 2048
-
-
-class LinkError(Exception):
-    """Base of every error of the MAVLink link."""
-
-
-class LinkTimeout(LinkError, TimeoutError):
-    """A wait (connection, telemetry) ran out of time."""
-
-
-class LinkLost(LinkError):
-    """The vehicle was connected and has fallen silent (see ``LinkConfig.lost_after_s``)."""
-
-
-class LinkClosed(LinkError):
-    """The link was closed while (or before) something waited on it."""
-
-
-class CommandRejected(LinkError):
-    """The vehicle answered a command with a final result other than ACCEPTED."""
-
-    def __init__(self, command: int, result: int) -> None:
-        self.command, self.result = int(command), int(result)
-        super().__init__(f"{_enum_name('MAV_CMD', command)} rejected: {_enum_name('MAV_RESULT', result)}")
-
-
-class CommandTimeout(LinkError, TimeoutError):
-    """No final COMMAND_ACK after every try."""
-
-    def __init__(self, command: int, attempts: int) -> None:
-        self.command, self.attempts = int(command), int(attempts)
-        super().__init__(f"{_enum_name('MAV_CMD', command)}: no COMMAND_ACK after {attempts} tries")
-
-
-def _text(raw: bytes | str) -> str:
-    return (raw.decode("utf-8", "replace") if isinstance(raw, (bytes, bytearray)) else str(raw)).rstrip("\x00")
-
-
-def _enum_name(enum: str, value: int) -> str:
-    entry = mav.enums.get(enum, {}).get(int(value))
-    return entry.name if entry is not None else f"{enum}({value})"
-
-
-@dataclass(frozen=True)
-class LinkConfig:
-    """Who we are on the link and how patient we are (wall seconds)."""
-
-    own_sysid: int = 255
-    own_compid: int = mav.MAV_COMP_ID_MISSIONPLANNER
-    vehicle_compid: int = 1
-    # Our HEARTBEAT every this many of the VEHICLE's simulated seconds (its GCS-lost failsafe
-    # counts sim time, so at a speed-up of 4 we send at 4 Hz wall), with the measured rate.
-    heartbeat_period_sim_s: float = 1.0
-    timesync_period_s: float = 1.0
-    # Lost after this many wall seconds without its HEARTBEAT, and at least 2.5 of its
-    # (1 Hz sim) heartbeat periods, so a slower-than-real-time swarm is not called lost.
-    lost_after_s: float = 2.0
-    command_timeout_s: float = 0.5
-    command_tries: int = 3
-    in_progress_timeout_s: float = 5.0
-    timesync_window: int = 8
-    sim_rate_hint: float = 1.0  # the vehicles' speed-up, used until TIMESYNC has fitted it
-
-    def __post_init__(self) -> None:
-        for name in ("own_sysid", "own_compid", "vehicle_compid"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 255:
-                raise ValueError(f"LinkConfig.{name} must be an integer in 1..255, got {v!r}")
-        for name in ("heartbeat_period_sim_s", "timesync_period_s", "lost_after_s", "command_timeout_s",
-                     "in_progress_timeout_s", "sim_rate_hint"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0.0:
-                raise ValueError(f"LinkConfig.{name} must be a finite number > 0, got {v!r}")
-        if not isinstance(self.command_tries, int) or self.command_tries < 1:
-            raise ValueError(f"LinkConfig.command_tries must be an integer >= 1, got {self.command_tries!r}")
-        if not isinstance(self.timesync_window, int) or self.timesync_window < 1:
-            raise ValueError(f"LinkConfig.timesync_window must be an integer >= 1, got {self.timesync_window!r}")
-
-
-@dataclass(frozen=True)
-class CommandAck:
-    """A command's final, accepted answer and what it took to get it."""
-
-    command: int
-    result: int
-    attempts: int  # COMMAND_LONGs sent (1 = no retry)
-    elapsed_s: float  # wall time from the first send to the final ACK
 
 
 class MavlinkLink:
@@ -230,7 +146,7 @@ class MavlinkLink:
 
     def wait_telemetry_after(self, t_sim_s: float, timeout_s: float) -> VehicleTelemetry:
         """Block until a snapshot newer than the vehicle's sim time t_sim_s exists; return it."""
-        if not isinstance(t_sim_s, (int, float)) or math.isnan(t_sim_s):
+        if not (is_real(t_sim_s) or t_sim_s == -math.inf):
             raise ValueError(f"t_sim_s must be a number, got {t_sim_s!r}")
         self._wait(lambda: self._telemetry.t_sim_s > t_sim_s, timeout_s,
                    f"no telemetry of vehicle {self.sysid} newer than t_sim = {t_sim_s} s")
@@ -280,7 +196,8 @@ class MavlinkLink:
             raise ValueError(f"COMMAND_LONG takes at most 7 params, got {len(params)}")
         timeout_s = self.config.command_timeout_s if timeout_s is None else timeout_s
         tries = self.config.command_tries if tries is None else tries
-        if not (math.isfinite(timeout_s) and timeout_s > 0.0) or tries < 1:
+        if not is_real(timeout_s) or timeout_s <= 0.0 or isinstance(tries, bool) or not isinstance(tries, int) \
+                or tries < 1:
             raise ValueError(f"need timeout_s > 0 and tries >= 1, got {timeout_s!r}, {tries!r}")
         with self._cond:
             lock = self._cmd_locks.setdefault(command, threading.Lock())
@@ -294,7 +211,7 @@ class MavlinkLink:
                 if attempts:
                     self.command_retries += 1
                     log.info("vehicle %d: %s unanswered, retry %d", self.sysid,
-                             _enum_name("MAV_CMD", command), attempts)
+                             enum_name("MAV_CMD", command), attempts)
                 self._send(self._tx.command_long_encode(self.sysid, self.config.vehicle_compid, command,
                                                         min(attempts, 255), *p))
                 attempts += 1
@@ -341,7 +258,7 @@ class MavlinkLink:
         HOME_POSITION / GLOBAL_POSITION_INT, waiting for one as long as a command would
         (LinkTimeout if none comes).
         """
-        if not isinstance(altitude_m, (int, float)) or not math.isfinite(altitude_m) or altitude_m <= 0.0:
+        if not is_real(altitude_m) or altitude_m <= 0.0:
             raise ValueError(f"takeoff altitude must be a finite number > 0 m, got {altitude_m!r}")
         self._wait(lambda: self._telemetry.home_amsl_m is not None,
                    self.config.command_timeout_s * self.config.command_tries,
@@ -356,7 +273,7 @@ class MavlinkLink:
 
     def set_message_interval(self, msg_id: int, hz: float) -> CommandAck:
         """Stream ``msg_id`` at ``hz`` (0 stops it; negative is a ValueError)."""
-        if not isinstance(hz, (int, float)) or not math.isfinite(hz) or hz < 0.0:
+        if not is_real(hz) or hz < 0.0:
             raise ValueError(f"message rate must be a finite number >= 0 Hz, got {hz!r}")
         interval_us = -1.0 if hz == 0.0 else 1e6 / hz
         return self.command_long(mav.MAV_CMD_SET_MESSAGE_INTERVAL, [float(msg_id), interval_us])
@@ -372,6 +289,7 @@ class MavlinkLink:
         if not np.all(np.isfinite(w)) or np.any(w < lo) or np.any(w > hi):
             raise ValueError(f"rotor speeds must be finite and in [{lo}, {hi}] rad/s, got {w.tolist()}")
         controls = [float(v) / hi for v in w] + [0.0] * 4
+        self._check_open()
         self._send(self._tx.set_actuator_control_target_encode(
             self._time_usec(), 0, self.sysid, self.config.vehicle_compid, controls))
 
@@ -381,17 +299,23 @@ class MavlinkLink:
         if q.shape != (4,) or not np.all(np.isfinite(q)) or abs(float(np.linalg.norm(q)) - 1.0) > 1e-3:
             raise ValueError(f"attitude must be a finite unit quaternion (w, x, y, z), got {q.tolist()}")
         f_max = self.params.thrust_max_n
-        if not isinstance(thrust_n, (int, float)) or not math.isfinite(thrust_n) or not 0.0 <= thrust_n <= f_max:
+        if not is_real(thrust_n) or not 0.0 <= thrust_n <= f_max:
             raise ValueError(f"thrust must be a finite number in [0, {f_max:.3f}] N, got {thrust_n!r}")
-        q_ned = frames.quat_enu_flu_to_ned_frd(q)
+        q_ned = frames.quat_enu_flu_to_ned_frd(q / np.linalg.norm(q))
         ignore_rates = (mav.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
                         | mav.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
                         | mav.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
+        self._check_open()
         self._send(self._tx.set_attitude_target_encode(
             self._time_usec() // 1000 & 0xFFFFFFFF, self.sysid, self.config.vehicle_compid, ignore_rates,
             [float(c) for c in q_ned], 0.0, 0.0, 0.0, float(thrust_n) / f_max))
 
     # ----- internals -----
+
+    def _check_open(self) -> None:
+        """Setpoints are fire-and-forget (a lost vehicle may come back), but not after close()."""
+        if self._closed:
+            raise LinkClosed(f"link to vehicle {self.sysid} is closed")
 
     @staticmethod
     def _time_usec() -> int:
@@ -415,7 +339,7 @@ class MavlinkLink:
             raise LinkLost(f"vehicle {self.sysid}: no HEARTBEAT for more than {self._lost_after_s():.1f} s")
 
     def _wait(self, ready: Callable[[], bool], timeout_s: float, what: str, lost_raises: bool = True) -> None:
-        if not isinstance(timeout_s, (int, float)) or not timeout_s >= 0.0:
+        if not is_real(timeout_s) or timeout_s < 0.0:
             raise ValueError(f"timeout_s must be a number >= 0, got {timeout_s!r}")
         deadline = time.monotonic() + timeout_s
         with self._cond:
@@ -488,14 +412,14 @@ class MavlinkLink:
             elif name == "TIMESYNC":
                 self._on_timesync(msg, now)
             elif name == "STATUSTEXT":
-                self.statustexts.append((now, int(msg.severity), _text(msg.text)))
+                self.statustexts.append((now, int(msg.severity), text_of(msg.text)))
             self._latest[name] = msg
             if self._telemetry.update(msg, now) and name == "LOCAL_POSITION_NED":
                 self._clock.add_stamp(now, msg.time_boot_ms / 1000.0)
             self._cond.notify_all()
         if name == "STATUSTEXT":
             level = logging.WARNING if msg.severity <= mav.MAV_SEVERITY_WARNING else logging.INFO
-            log.log(level, "vehicle %d says: %s", self.sysid, _text(msg.text))
+            log.log(level, "vehicle %d says: %s", self.sysid, text_of(msg.text))
         if became_connected:
             log.info("vehicle %d connected (from %s:%d)", self.sysid, *self._vehicle_addr)
             self._notify(True)

@@ -63,10 +63,12 @@ def _frozen_array(values: Any, shape: tuple[int, ...], name: str) -> np.ndarray:
     return a
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # arrays inside: compare fields, not snapshots
 class VehicleTelemetry:
     """The latest of each stream of one vehicle, in ENU/FLU and SI units.
 
+    ``armed`` and ``mode`` come from HEARTBEAT (1 Hz of sim time), so they can lag a
+    command's ACK by up to a heartbeat period.
     ``t_sim_s`` is the VEHICLE's simulated time of the older of the latest position and
     attitude samples, so everything kinematic in the snapshot is at least that new; the
     service steps its controllers on this clock. ``received_wall_s`` is the link's

@@ -208,6 +208,23 @@ def test_vanished_vehicle_is_reported_lost_and_pending_calls_raise():
             link.arm()
 
 
+def test_a_paused_vehicle_is_lost_then_found_again():
+    events: list[tuple[int, bool]] = []
+    with VehicleProc(sysid=11, speedup=4) as v, \
+            MavlinkLink(11, v.port, on_connection_change=lambda s, c: events.append((s, c))) as link:
+        link.wait_connected(READY_S)
+        os.kill(v.pid, signal.SIGSTOP)
+        try:
+            _wait_for(lambda: not link.connected, "the paused vehicle reported lost")
+            with pytest.raises(LinkLost):
+                link.arm()
+        finally:
+            os.kill(v.pid, signal.SIGCONT)
+        link.wait_connected(WAIT_S)
+        assert events == [(11, True), (11, False), (11, True)]
+        assert link.arm().result == mav.MAV_RESULT_ACCEPTED
+
+
 def test_wait_connected_times_out_with_a_named_error():
     with MavlinkLink(9, free_udp_port()) as link:
         with pytest.raises(LinkTimeout):
