@@ -88,8 +88,10 @@ class RunLogWriter:
 def _fmt(v: object) -> str:
     if v is None:
         return ""
-    if isinstance(v, float):
-        return repr(v) if math.isfinite(v) else ("nan" if math.isnan(v) else str(v))
+    if isinstance(v, (float, np.floating)):
+        return repr(float(v))  # repr of np.float64 is "np.float64(...)": convert first
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
     return str(v)
 
 
