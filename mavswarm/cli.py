@@ -141,13 +141,23 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(_run="sitl.simulate:run")
 
 
+def _add_bench(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="solver and simulation speed figures (prints a table)",
+                       description="Time P1 (every scheme), P2, P3 and P4 per solve, followers per core, "
+                       "and mavswarm simulate of Example One. A benchmark: figures, not pass/fail.")
+    p.add_argument("--json", metavar="FILE", default=None, help="also write the figures as JSON")
+    p.add_argument("--quick", action="store_true", help="shorter runs (9 s closed loops)")
+    _add_common(p)
+    p.set_defaults(_run="mavswarm.bench:run")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="mavswarm",
         description="MAVLink SITL ground-control service for quadrotor swarms "
         "(leader-follower distributed MPC).")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for add in (_add_vehicle, _add_sitl, _add_simulate):
+    for add in (_add_vehicle, _add_sitl, _add_simulate, _add_bench):
         add(sub)
     return parser
 
