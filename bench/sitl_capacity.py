@@ -7,8 +7,11 @@ Two figures:
 2. Capacity: N is stepped up (``--rtf-ns``); for each N the real-time factor of every
    vehicle is d(sim time)/d(wall time) over a window (default 12 s), with sim time read
    from ``time_boot_ms`` of its ATTITUDE (or SYSTEM_TIME) messages, divided by the
-   requested speed-up. Reported: min / median RTF per N and the largest N with
-   min RTF >= 0.95. Stepping stops after the first N that fails (``--keep-going`` not).
+   requested speed-up. The window starts once every vehicle has caught up with the shared
+   clock (lag < 0.1 s): vehicles fall behind while N interpreters start and then run
+   faster than real time to catch up, which would read as RTF > 1. Reported: min / median
+   RTF per N, the lag at the end, and the largest N with min RTF >= 0.95 (and settled).
+   Stepping stops after the first N that fails (``--keep-going`` not).
 
 Each swarm is a real ``mavswarm sitl`` subprocess; one probe socket acts as the ground
 station every vehicle streams to (a realistic load: the formation service is such a
@@ -41,6 +44,7 @@ os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import common  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
+SETTLE_LAG_S = 0.1
 ATTITUDE, SYSTEM_TIME = common.MAVLINK_MSG_ID_ATTITUDE, common.MAVLINK_MSG_ID_SYSTEM_TIME
 
 
@@ -100,15 +104,15 @@ class SimClockProbe:
         if time.monotonic() - self._last_ping >= 0.5:
             self.ping()
 
-    def sample(self, sysids: set[int], timeout_s: float) -> dict[int, tuple[float, int]]:
-        """sysid -> (wall monotonic s, time_boot_ms) of the first message after a drain."""
+    def sample(self, sysids: set[int], timeout_s: float) -> dict[int, tuple[float, int, float]]:
+        """sysid -> (wall monotonic s, time_boot_ms, wall UNIX s) of the first message after a drain."""
         self.keep_alive()
         try:
             while True:
                 self.sock.recv(65535)
         except BlockingIOError:
             pass
-        got: dict[int, tuple[float, int]] = {}
+        got: dict[int, tuple[float, int, float]] = {}
         deadline = time.monotonic() + timeout_s
         while set(got) < sysids and time.monotonic() < deadline:
             self.keep_alive()
@@ -119,10 +123,10 @@ class SimClockProbe:
                 data = self.sock.recv(65535)
             except BlockingIOError:
                 continue
-            now = time.monotonic()
+            now, now_unix = time.monotonic(), time.time()
             for sysid, tb in sim_times_ms(data):
                 if sysid in sysids and sysid not in got:
-                    got[sysid] = (now, tb)
+                    got[sysid] = (now, tb, now_unix)
         return got
 
     def idle(self, seconds: float) -> None:
@@ -159,6 +163,8 @@ class SitlRun:
                 *done, buf = buf.split(b"\n")
                 self.lines += [d.decode() for d in done]
         self.startup_s = time.monotonic() - t0
+        started = next(l for l in self.lines if l.startswith("STARTED"))
+        self.epoch_unix_s = float(started.split("epoch=")[1].split()[0])
         self.children = psutil.Process(self.proc.pid).children()
         self.ports = [self.base + k for k in range(1, n + 1)]
 
@@ -197,6 +203,9 @@ class RtfFigure:
     rtf_median: float
     rtf_max: float
     vehicles_seen: int
+    settle_s: float
+    settled: bool
+    lag_end_max_s: float
     machine_cpu_percent: float
     loadavg_1m: float
     startup_s: float
@@ -226,8 +235,21 @@ def measure_rtf(n: int, window_s: float, args: argparse.Namespace) -> RtfFigure:
     probe = SimClockProbe(run.ports)
     try:
         probe.ping()
-        probe.idle(2.0)
         sysids = set(range(1, n + 1))
+
+        def lags(sample: dict) -> list[float]:  # shared clock minus the vehicle's sim time
+            return [(u - run.epoch_unix_s) * args.speedup - tb / 1000.0 for _, tb, u in sample.values()]
+        # Vehicles fall behind the shared clock while N interpreters start, then catch up
+        # faster than real time: measuring then would report RTF > 1. Wait until every
+        # vehicle is within SETTLE_LAG_S of the clock (or give up after args.settle_timeout).
+        t0, settled = time.monotonic(), False
+        while time.monotonic() - t0 < args.settle_timeout:
+            got = probe.sample(sysids, 10.0)
+            if len(got) == n and max(lags(got)) < SETTLE_LAG_S:
+                settled = True
+                break
+            probe.idle(1.0)
+        settle_s = time.monotonic() - t0
         first = probe.sample(sysids, 10.0)
         psutil.cpu_percent(None)
         probe.idle(window_s)
@@ -237,6 +259,7 @@ def measure_rtf(n: int, window_s: float, args: argparse.Namespace) -> RtfFigure:
         if not rtf:
             raise RuntimeError(f"N={n}: no ATTITUDE/SYSTEM_TIME received from any vehicle")
         return RtfFigure(n, window_s, min(rtf), statistics.median(rtf), max(rtf), len(rtf),
+                         settle_s, settled, max(lags(last)),
                          psutil.cpu_percent(None), os.getloadavg()[0], run.startup_s)
     finally:
         probe.close()
@@ -260,6 +283,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--speedup", type=float, default=1.0)
     ap.add_argument("--model", default="paper", choices=["paper", "rigid-body"])
     ap.add_argument("--ready-timeout", type=float, default=300.0)
+    ap.add_argument("--settle-timeout", type=float, default=60.0,
+                    help="max s to wait for every vehicle to catch up with the clock (60)")
     args = ap.parse_args(argv)
 
     report: dict = {"command": " ".join([Path(sys.executable).name, *sys.argv]),
@@ -276,9 +301,11 @@ def main(argv: list[str] | None = None) -> int:
     for n in args.rtf_ns:
         fig = measure_rtf(n, args.rtf_window, args)
         report["rtf"].append(asdict(fig))
-        ok = fig.rtf_min >= args.threshold and fig.vehicles_seen == n
+        ok = fig.rtf_min >= args.threshold and fig.vehicles_seen == n and fig.settled
         print(f"rtf  N={n:3d}  min {fig.rtf_min:.3f}  median {fig.rtf_median:.3f}  max "
-              f"{fig.rtf_max:.3f}  seen {fig.vehicles_seen}/{n}  (machine "
+              f"{fig.rtf_max:.3f}  seen {fig.vehicles_seen}/{n}  settled "
+              f"{'yes' if fig.settled else 'NO'} after {fig.settle_s:.0f} s, end lag max "
+              f"{fig.lag_end_max_s:.2f} s  (machine "
               f"{fig.machine_cpu_percent:.0f} %, load {fig.loadavg_1m:.2f}, start-up "
               f"{fig.startup_s:.1f} s)  {'ok' if ok else 'BELOW'}", flush=True)
         if ok:
