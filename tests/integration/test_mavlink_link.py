@@ -102,6 +102,12 @@ def test_rejected_command_and_bad_arguments():
                 bad()
         assert link.tx_counts.get("COMMAND_LONG") == sent.get("COMMAND_LONG")
         assert link.set_mode("hold").attempts == 1
+        link.arm()
+        _wait_for(lambda t: t.armed, "armed", link=link)
+        assert link.disarm().result == mav.MAV_RESULT_ACCEPTED
+        _wait_for(lambda t: not t.armed, "disarmed", link=link)
+        link.arm()
+        assert link.disarm(force=True).result == mav.MAV_RESULT_ACCEPTED
 
 
 def test_bad_setpoints_raise_and_nothing_is_sent():
