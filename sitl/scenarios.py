@@ -236,11 +236,17 @@ class Scenario:
     def start_of(self, sysid: int) -> VehicleStart:
         return next(s for s in self.starts if s.sysid == sysid)
 
-    def with_followers(self, n_followers: int, spacing_m: float = 2.0) -> "Scenario":
-        """The same reference with ``n_followers`` followers in a V with follower-follower
-        edges (:func:`gcs.control.formation.v_formation`), starting on the ground behind the
-        leader on a grid ``spacing_m`` apart."""
-        formation = v_formation(n_followers, spacing_m=spacing_m, leader=self.leader)
+    def with_followers(self, n_followers: int, spacing_m: float = 2.0, cross_links: bool = False) -> "Scenario":
+        """The same reference with ``n_followers`` followers in a V (:func:`v_formation`):
+        each follower keeps its offset from the follower ahead of it on its arm (follower-
+        follower edges), starting on the ground behind the leader on a grid ``spacing_m`` apart.
+
+        ``cross_links`` adds mutual edges between the two followers of each rank. Measured
+        (spiral, 60 s, P2): without them every follower forms within 30 s; with them the far
+        followers keep oscillating (errors 0.1-0.25 m at 60 s): each edge adds one sample of
+        delay to a loop that now closes on itself, and the attitude loop's lag does the rest.
+        """
+        formation = v_formation(n_followers, spacing_m=spacing_m, cross_links=cross_links, leader=self.leader)
         lead = self.start_of(self.leader)
         cols = math.ceil(math.sqrt(n_followers))
         starts = [lead]
