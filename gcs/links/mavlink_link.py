@@ -60,7 +60,8 @@ _MAX_PACKET = 2048
 class MavlinkLink:
     """The service's end of one vehicle's MAVLink link. Use as a context manager."""
 
-    def __init__(self, sysid: int, port: int, *, host: str = "127.0.0.1", config: LinkConfig = LinkConfig(),
+    def __init__(self, sysid: int, port: int, *, host: str = "127.0.0.1", bind_host: str = "127.0.0.1",
+                 config: LinkConfig = LinkConfig(),
                  params: QuadParams = PAPER_QUAD,
                  on_connection_change: Callable[[int, bool], None] | None = None) -> None:
         if isinstance(sysid, bool) or not isinstance(sysid, int) or not 1 <= sysid <= 255:
@@ -73,7 +74,7 @@ class MavlinkLink:
         self._vehicle_addr = (socket.gethostbyname(host), port)
         self._on_change = on_connection_change
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self._sock.bind(("127.0.0.1", 0))
+        self._sock.bind((bind_host, 0))  # port 0: the OS picks a free one; the vehicle learns it
         self._sock.setblocking(False)
         self._tx = mav.MAVLink(None, srcSystem=config.own_sysid, srcComponent=config.own_compid)
         self._rx = mav.MAVLink(None)
@@ -120,7 +121,9 @@ class MavlinkLink:
             self._cond.notify_all()
         self._stop.set()
         try:  # wake select() now rather than at its next timeout
-            socket.socket(socket.AF_INET, socket.SOCK_DGRAM).sendto(b"", self.local_address)
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as waker:
+                host, port = self.local_address
+                waker.sendto(b"", ("127.0.0.1" if host == "0.0.0.0" else host, port))
         except OSError:
             pass
         self._thread.join(timeout=5.0)
