@@ -151,13 +151,29 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(_run="mavswarm.bench:run")
 
 
+def _add_view(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("view", help="browser viewer and control panel of a swarm (Viser, from Zenoh)",
+                       description="Serve a Viser page that shows a swarm from its Zenoh telemetry "
+                       "and sends commands to its formation service. Prints the URL.")
+    p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; "
+                   "default tcp/127.0.0.1:7447 when no --zenoh-listen is given)")
+    p.add_argument("--zenoh-listen", default=None, metavar="ENDPOINT",
+                   help="Zenoh endpoint to listen on (optional)")
+    p.add_argument("--swarm", default="default", help="swarm name, the key chunk after mavswarm/")
+    p.add_argument("--port", type=_int_range(1, 65535), default=8080, help="HTTP port (default 8080)")
+    p.add_argument("--host", default="127.0.0.1", help="HTTP bind address (default 127.0.0.1)")
+    _add_common(p)
+    p.set_defaults(_run="web.app:run")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="mavswarm",
         description="MAVLink SITL ground-control service for quadrotor swarms "
         "(leader-follower distributed MPC).")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for add in (_add_vehicle, _add_sitl, _add_simulate, _add_bench):
+    for add in (_add_vehicle, _add_sitl, _add_simulate, _add_bench, _add_view):
         add(sub)
     return parser
 

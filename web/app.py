@@ -1,0 +1,207 @@
+"""``mavswarm view``: the browser viewer and control panel, fed from Zenoh only.
+
+Threads, and why: Zenoh delivers telemetry on its own threads, and those callbacks only
+store (the bus keeps the latest message per sysid; ours stamps its wall-clock arrival).
+One render thread wakes at ``rate_hz``, takes a snapshot and draws it inside
+``server.atomic()`` (one batch of websocket messages per frame). Viser runs GUI callbacks on
+its thread pool, where commands are sent and their replies awaited. So a slow or stalled
+browser delays only the render thread, never a Zenoh callback and never a controller,
+which lives in another process and publishes whatever the viewer does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import threading
+import time
+from dataclasses import dataclass
+
+import viser
+
+from gcs.links.bus_config import BusConfig
+from gcs.links.codec import Telemetry
+from gcs.links.keys import Role
+from gcs.links.zenoh_bus import ZenohBus
+from web.panel import ControlPanel
+from web.scene import SwarmScene
+
+__all__ = ["Viewer", "ViewerStats", "run", "DEFAULT_CONNECT", "bus_config_from_args"]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+VIEWER_NODE_ID = 0  # viewers send anonymously (docs/zenoh.md: 0 = an anonymous viewer)
+
+
+@dataclass(frozen=True, slots=True)
+class ViewerStats:
+    """What the render thread has done since start (for the benchmark and the logs)."""
+
+    frames: int  # render-loop iterations that drew
+    fresh_frames: int  # frames that carried at least one new telemetry message
+    elapsed_s: float
+    vehicles: int
+    telemetry_rx: int  # telemetry messages accepted by the callback
+
+    @property
+    def frame_hz(self) -> float:
+        return self.frames / self.elapsed_s if self.elapsed_s > 0 else 0.0
+
+    @property
+    def fresh_hz(self) -> float:
+        return self.fresh_frames / self.elapsed_s if self.elapsed_s > 0 else 0.0
+
+
+class Viewer:
+    """A Viser server that shows one swarm and sends its commands.
+
+    ``Viewer(bus_config, port=8080).start()`` returns the URL; ``stop()`` undoes everything.
+    ``mavswarm demo`` can start it in-process (it opens its own Zenoh session, so it sees
+    exactly what a viewer in another process would) or run ``mavswarm view`` as a subprocess.
+    """
+
+    def __init__(self, bus_config: BusConfig, *, port: int = 8080, host: str = "127.0.0.1",
+                 rate_hz: float = 25.0, command_timeout_s: float = 2.0,
+                 trail_points: int = 120) -> None:
+        if not isinstance(bus_config, BusConfig):
+            raise ValueError(f"bus_config must be a BusConfig, got {type(bus_config).__name__}")
+        if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+            raise ValueError(f"port must be an integer in 0..65535, got {port!r}")
+        if not 1.0 <= rate_hz <= 120.0:
+            raise ValueError(f"rate_hz must be in 1..120, got {rate_hz!r}")
+        if not command_timeout_s > 0:
+            raise ValueError(f"command_timeout_s must be > 0, got {command_timeout_s!r}")
+        self.bus_config, self.host, self._port = bus_config, host, port
+        self.rate_hz, self._timeout_s, self._trail_points = rate_hz, command_timeout_s, trail_points
+        self._bus: ZenohBus | None = None
+        self._server: viser.ViserServer | None = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._rx_wall_s: dict[int, float] = {}
+        self._rx_count = 0
+        self._frames = self._fresh = 0
+        self._t0 = 0.0
+        self.scene: SwarmScene | None = None
+        self.panel: ControlPanel | None = None
+
+    # ------------------------------------------------------------ lifecycle
+    def start(self) -> str:
+        """Open the Zenoh session and the web server, start drawing; returns the URL."""
+        if self._server is not None:
+            return self.url
+        self._bus = ZenohBus(self.bus_config, node_id=VIEWER_NODE_ID).open()
+        try:
+            self._bus.subscribe_telemetry(self._on_telemetry)
+            self._bus.watch_alive()
+            self._server = viser.ViserServer(host=self.host, port=self._port,
+                                             label="mavswarm", verbose=False)
+            self.panel = ControlPanel(self._server, self._bus, command_timeout_s=self._timeout_s)
+            self.scene = SwarmScene(self._server, trail_points=self._trail_points,
+                                    on_slot_dropped=self.panel.send_offset)
+        except BaseException:
+            self.stop()
+            raise
+        self._stop.clear()
+        self._t0 = time.monotonic()
+        self._thread = threading.Thread(target=self._render_loop, name="viewer-render", daemon=True)
+        self._thread.start()
+        log.info("viewer at %s (swarm %r)", self.url, self.bus_config.swarm)
+        return self.url
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        if self._server is not None:
+            self._server.stop()
+            self._server = None
+        if self._bus is not None:
+            self._bus.close()
+            self._bus = None
+
+    def __enter__(self) -> Viewer:
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    @property
+    def port(self) -> int:
+        return self._server.get_port() if self._server is not None else self._port
+
+    @property
+    def url(self) -> str:
+        host = "127.0.0.1" if self.host in ("0.0.0.0", "") else self.host
+        return f"http://{host}:{self.port}"
+
+    def stats(self) -> ViewerStats:
+        return ViewerStats(self._frames, self._fresh, time.monotonic() - self._t0,
+                           len(self._rx_wall_s), self._rx_count)
+
+    # ------------------------------------------------------------ threads
+    def _on_telemetry(self, msg: Telemetry) -> None:
+        """Zenoh thread: stamp and return (the bus has already stored the message)."""
+        self._rx_wall_s[msg.sysid] = time.monotonic()
+        self._rx_count += 1
+
+    def _render_loop(self) -> None:
+        period = 1.0 / self.rate_hz
+        slow_every = max(1, round(self.rate_hz / 5.0))  # trails, labels, plot samples: 5 Hz
+        panel_every = max(1, round(self.rate_hz / 2.0))  # table and plots: 2 Hz
+        last_seq: dict[int, int] = {}
+        next_t = time.monotonic()
+        k = 0
+        while not self._stop.is_set():
+            try:
+                telem = self._bus.latest_telemetry()
+                fresh = any(last_seq.get(s) != m.seq for s, m in telem.items())
+                last_seq = {s: m.seq for s, m in telem.items()}
+                slow = k % slow_every == 0
+                self.scene.drag_enabled = bool(self.panel.drag.value)
+                with self._server.atomic():
+                    self.scene.update(telem, slow=slow)
+                    if slow:
+                        self.panel.observe(telem)
+                    if k % panel_every == 0:
+                        alive = any(r is Role.SERVICE for r, _ in self._bus.alive())
+                        self.panel.refresh(telem, dict(self._rx_wall_s), alive, time.monotonic())
+                self._frames += 1
+                self._fresh += fresh
+            except Exception:  # keep drawing: one bad frame must not end the viewer
+                log.exception("render frame failed")
+            k += 1
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay < -period:  # fell behind (a slow machine): do not try to catch up
+                next_t = time.monotonic()
+            elif delay > 0:
+                self._stop.wait(delay)
+
+
+def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
+    connect = tuple(args.zenoh_connect or ())
+    listen = (args.zenoh_listen,) if args.zenoh_listen else ()
+    if not connect and not listen:
+        connect = (DEFAULT_CONNECT,)
+    return BusConfig(swarm=args.swarm, listen=listen, connect=connect)
+
+
+def run(args: argparse.Namespace) -> int:
+    """``mavswarm view``: serve until Ctrl-C or SIGTERM."""
+    viewer = Viewer(bus_config_from_args(args), port=args.port, host=args.host)
+    done = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    url = viewer.start()
+    print(f"mavswarm view: open {url}", flush=True)
+    try:
+        while not done.wait(0.5):
+            pass
+    except KeyboardInterrupt:
+        pass
+    finally:
+        viewer.stop()
+    return 0
