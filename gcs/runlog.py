@@ -40,7 +40,7 @@ from typing import IO, Iterable, Mapping
 
 import numpy as np
 
-__all__ = ["COLUMNS", "RunLogWriter", "RunLog", "read_run_log"]
+__all__ = ["COLUMNS", "RunLogWriter", "RunLog", "read_run_log", "make_row"]
 
 COLUMNS = (
     "t_s", "sysid", "role",
@@ -142,3 +142,26 @@ def _num(text: str | None) -> float:
 def rows_from(iterable: Iterable[Mapping[str, object]]) -> list[dict[str, object]]:
     """Complete partial rows with empty values (helper for writers that know less)."""
     return [{c: r.get(c) for c in COLUMNS} for r in iterable]
+
+
+def make_row(t_s: float, sysid: int, role: str, view, rotor_rad_s, omega_min_rad_s: float,
+             omega_max_rad_s: float, target_p, target_eul, error_m: float, att_err_rad: float,
+             solve_s: float, lower_solve_ms: float, status: str, fallback, nbytes: int) -> dict[str, object]:
+    """One row from a vehicle's kinematic view (``vehicles.dynamics.KinematicView``-like) and
+    what its agent decided; the one row builder of the offline runner and the live service.
+    ``fallback`` is an enum (``NONE`` or None logs as empty) or a name."""
+    r = rotor_rad_s
+    fb = "" if fallback is None or getattr(fallback, "name", "") == "NONE" else getattr(fallback, "name", str(fallback))
+    return {
+        "t_s": t_s, "sysid": sysid, "role": role,
+        "x_m": view.p_enu_m[0], "y_m": view.p_enu_m[1], "z_m": view.p_enu_m[2],
+        "vx_m_s": view.v_enu_m_s[0], "vy_m_s": view.v_enu_m_s[1], "vz_m_s": view.v_enu_m_s[2],
+        "roll_rad": view.euler_rad[0], "pitch_rad": view.euler_rad[1], "yaw_rad": view.euler_rad[2],
+        "target_x_m": target_p[0], "target_y_m": target_p[1], "target_z_m": target_p[2],
+        "target_roll_rad": target_eul[0], "target_pitch_rad": target_eul[1], "target_yaw_rad": target_eul[2],
+        "error_m": error_m, "attitude_error_rad": att_err_rad,
+        "omega1_rad_s": r[0], "omega2_rad_s": r[1], "omega3_rad_s": r[2], "omega4_rad_s": r[3],
+        "omega_min_rad_s": omega_min_rad_s, "omega_max_rad_s": omega_max_rad_s,
+        "solve_ms": 1e3 * solve_s, "lower_solve_ms": lower_solve_ms,
+        "status": status, "fallback": fb, "neighbour_bytes": nbytes,
+    }

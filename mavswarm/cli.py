@@ -167,13 +167,65 @@ def _add_view(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(_run="web.app:run")
 
 
+def _add_service_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", default="line",
+                   help="line (Example One), spiral (Example Two), or a scenario TOML file")
+    p.add_argument("--followers", type=_int_range(1, 100), default=None, metavar="N",
+                   help="replace the scenario's followers by N in a V with follower-follower edges")
+    p.add_argument("--info", choices=["full", "limited"], default="full",
+                   help="full = Problem P2 (whole plans shared), limited = P3 (state + first input)")
+    p.add_argument("--duration", type=_positive_float, default=None, metavar="S",
+                   help="simulated seconds of the scenario run (default: the scenario's)")
+    p.add_argument("--speedup", type=_positive_float, default=1.0,
+                   help="the vehicles' simulation speed-up (demo: launches them so; formation: a hint)")
+    p.add_argument("--base-port", type=_int_range(1024, 65000), default=14540,
+                   help="vehicle s is on UDP base + s (default 14540)")
+    p.add_argument("--swarm", default="default", help="Zenoh swarm name (key prefix mavswarm/<swarm>/)")
+    p.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
+    p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to, e.g. tcp/192.168.1.20:7447 (repeatable)")
+    p.add_argument("--log-dir", default=None, metavar="DIR",
+                   help="write run.csv, metrics.json, latency.csv and vehicle-<s>.tlog here")
+    p.add_argument("--land-at-end", action="store_true", help="land when the scenario ends (default: hold)")
+    p.add_argument("--hold-on-exit", action="store_true",
+                   help="on Ctrl-C/SIGTERM hold the vehicles instead of landing them")
+    p.add_argument("--no-latency-compensation", action="store_true",
+                   help="do not predict the measured state forward by the measured latency")
+
+
+def _add_formation(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("formation", help="run the formation service against running vehicles",
+                       description="Connect to the scenario's vehicles (UDP base + sysid), arm, enter "
+                       "OFFBOARD and fly the leader (P1) and followers (P2/P3) over MAVLink, agents "
+                       "talking over Zenoh (default: listen on tcp/127.0.0.1:7447).")
+    _add_service_flags(p)
+    p.add_argument("--agent", type=_int_range(1, 255), default=None, metavar="SYSID",
+                   help="run only this agent (the leader's process also serves viewer commands)")
+    p.add_argument("--wait-start", action="store_true",
+                   help="do not start at once: wait for ARM/START commands from a viewer")
+    _add_common(p)
+    p.set_defaults(_run="mavswarm.formation:run")
+
+
+def _add_demo(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="vehicles + formation service (+ viewer) in one command",
+                       description="Start the scenario's vehicles, the formation service and, unless "
+                       "--headless, the browser viewer if available; Ctrl-C lands and stops all.")
+    _add_service_flags(p)
+    p.add_argument("--headless", action="store_true", help="no viewer; exit when the scenario ends")
+    p.add_argument("--port", type=_int_range(1024, 65535), default=8080, help="viewer HTTP port (default 8080)")
+    _add_common(p)
+    p.set_defaults(_run="mavswarm.demo:run")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="mavswarm",
         description="MAVLink SITL ground-control service for quadrotor swarms "
         "(leader-follower distributed MPC).")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for add in (_add_vehicle, _add_sitl, _add_simulate, _add_bench, _add_view):
+    for add in (_add_vehicle, _add_sitl, _add_simulate, _add_bench, _add_view, _add_formation, _add_demo):
         add(sub)
     return parser
 

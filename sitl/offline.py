@@ -34,7 +34,7 @@ from gcs.control.follower_mpc import FollowerMpcConfig, InfoPattern, NeighbourDa
 from gcs.control.leader_nmpc import LeaderMpcConfig
 from gcs.links import codec
 from gcs.metrics import compute_metrics, write_metrics
-from gcs.runlog import RunLogWriter, read_run_log
+from gcs.runlog import RunLogWriter, make_row, read_run_log
 from sitl.scenarios import Scenario
 from vehicles.autopilot import Arm, AttitudeSetpoint, Autopilot, AutopilotConfig, FlightMode, RotorSetpoint, SetMode
 from vehicles.dynamics import DynamicsModel
@@ -210,24 +210,10 @@ def run_offline(config: OfflineConfig, log_path: Path, *, progress: bool = False
 
 
 def _row(t_s, v: SimVehicle, role, target_p, target_eul, error_m, att_err, solve_s, status, fallback, nbytes):
-    view = v.view
-    r = v.plant.rotor_rad_s
-    fb = "" if fallback is None or getattr(fallback, "name", "") == "NONE" else getattr(fallback, "name", str(fallback))
     p4 = v.p4_solve_s
-    return {
-        "t_s": t_s, "sysid": v.sysid, "role": role,
-        "x_m": view.p_enu_m[0], "y_m": view.p_enu_m[1], "z_m": view.p_enu_m[2],
-        "vx_m_s": view.v_enu_m_s[0], "vy_m_s": view.v_enu_m_s[1], "vz_m_s": view.v_enu_m_s[2],
-        "roll_rad": view.euler_rad[0], "pitch_rad": view.euler_rad[1], "yaw_rad": view.euler_rad[2],
-        "target_x_m": target_p[0], "target_y_m": target_p[1], "target_z_m": target_p[2],
-        "target_roll_rad": target_eul[0], "target_pitch_rad": target_eul[1], "target_yaw_rad": target_eul[2],
-        "error_m": error_m, "attitude_error_rad": att_err,
-        "omega1_rad_s": r[0], "omega2_rad_s": r[1], "omega3_rad_s": r[2], "omega4_rad_s": r[3],
-        "omega_min_rad_s": v.omega_min, "omega_max_rad_s": v.omega_max,
-        "solve_ms": 1e3 * solve_s,
-        "lower_solve_ms": 1e3 * float(np.median(p4)) if p4 else math.nan,
-        "status": status, "fallback": fb, "neighbour_bytes": nbytes,
-    }
+    return make_row(t_s, v.sysid, role, v.view, v.plant.rotor_rad_s, v.omega_min, v.omega_max, target_p,
+                    target_eul, error_m, att_err, solve_s, 1e3 * float(np.median(p4)) if p4 else math.nan,
+                    status, fallback, nbytes)
 
 
 class _NoBar:

@@ -1,0 +1,530 @@
+"""The formation service: the agents of :mod:`gcs.agents` flown over MAVLink and Zenoh.
+
+What :func:`sitl.offline.run_offline` does in lock-step, this does live: each vehicle is a
+``mavswarm vehicle`` process reached by a :class:`~gcs.links.mavlink_link.MavlinkLink`, and the
+agents hear each other only through Zenoh (:class:`~gcs.links.zenoh_bus.ZenohBus`): every agent
+publishes on its own ``agent/<sysid>/state`` key and every follower reads its neighbours from
+the bus's latest-value table, also when they live in the same process. ``agents`` selects
+which agents this process runs (all by default; ``mavswarm formation --agent S`` runs one).
+
+One control loop steps every hosted agent (not a thread per agent): the solves are short
+(P1 ~1 ms, P2/P3 ~0.1 ms) and Python threads would serialise on the GIL anyway; one loop
+keeps the paper's synchronous scheme exact (at step k every follower uses what its
+neighbours published at k-1: the bus table is read before anyone publishes at k) and
+costs one wake-up per step instead of N.
+
+Time. Steps follow the vehicles' simulated time: step k is due at t_k = t_0 + k T, and runs
+as soon as every hosted vehicle's telemetry is stamped at or after t_k, so the loop runs as
+fast as the vehicles' ``--speedup``. Latency compensation: a setpoint computed from a sample
+stamped t_s reaches the vehicle at t_s + L (L = telemetry age + solve + link, in sim time). L
+is measured every step (the link's TIMESYNC estimate of the vehicle's sim time when the
+setpoint is sent, minus the sample's stamp); its running median L^ is used to predict the
+sample forward to t_s + L^ with the model (the leader's 12-state eq. (1)-(4) under the rotor
+speeds being applied; a follower's x_tr under its commanded u_tr), and the step is solved as
+of that time (the leader's reference is read at t_ref + L^). The measured L goes to
+``latency.csv`` and ``metrics.json`` (``latency_ms``).
+
+Staleness. A neighbour whose data is older than ``stale_after_samples`` T (sim time) is
+reported (log, telemetry failsafe NEIGHBOUR_STALE) while its last plan is extrapolated
+(``FollowerMpc.solve(now_s=)`` ages it by whole samples); older than ``hold_after_samples`` T
+the follower is put in HOLD over MAVLink and stops sending setpoints until RESUME.
+
+Commands from viewers are decided by :func:`gcs.service_commands.decide` on the Zenoh thread
+and carried out here, on the control thread.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+
+from gcs.agents import (FollowerAgent, LeaderAgent, angle_error_rad, initial_neighbour_data, leader_state,
+                        translational_state)
+from gcs.control.follower_mpc import FollowerMpcConfig, InfoPattern, NeighbourData
+from gcs.control.formation import Formation
+from gcs.control.leader_nmpc import LeaderMpcConfig
+from gcs.control.references import Reference
+from gcs.links import codec
+from gcs.links.bus_config import BusConfig
+from gcs.links.command_codec import Command, ReplyStatus
+from gcs.links.keys import Role
+from gcs.links.mavlink_link import LinkConfig, MavlinkLink
+from gcs.links.mavlink_telemetry import FlightMode, LandedState
+from gcs.links.tlog import RecordingLink, TlogWriter
+from gcs.links.zenoh_bus import ZenohBus
+from gcs.metrics import compute_metrics, summary_ms, write_metrics
+from gcs.runlog import RunLogWriter, make_row, read_run_log
+from gcs.service_commands import Action, ActionKind, CommandContext, Phase, decide
+from gcs.service_support import (neighbour_data, predict_leader_view, predict_translational_view, view_of,
+                                 viewer_telemetry)
+from vehicles.dynamics import DynamicsModel
+from vehicles.params import PAPER_QUAD, QuadParams
+
+__all__ = ["ServiceConfig", "FormationService", "Phase"]
+
+log = logging.getLogger(__name__)
+_WIRE = {InfoPattern.FULL: codec.InfoPattern.FULL, InfoPattern.LIMITED: codec.InfoPattern.LIMITED}
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    """One formation flight, live. ``ports``: sysid -> UDP port of each vehicle flown here."""
+
+    reference: Reference
+    formation: Formation
+    ports: Mapping[int, int]
+    bus: BusConfig
+    info: InfoPattern = InfoPattern.FULL
+    duration_s: float = 30.0
+    scenario_name: str = "custom"
+    agents: tuple[int, ...] | None = None  # None: every agent of the formation
+    model: DynamicsModel = DynamicsModel.PAPER
+    params: QuadParams = PAPER_QUAD
+    leader: LeaderMpcConfig = field(default_factory=LeaderMpcConfig)
+    follower: FollowerMpcConfig = field(default_factory=FollowerMpcConfig)
+    log_dir: Path | None = None
+    autostart: bool = True  # arm, offboard and start at once (else wait for START)
+    exit_when_done: bool = True  # return after the scenario (else keep serving commands)
+    land_at_end: bool = False
+    land_on_exit: bool = True  # Ctrl-C / SIGTERM: land (else hold)
+    stale_after_samples: float = 3.0
+    hold_after_samples: float = 6.0
+    compensate_latency: bool = True
+    speedup_hint: float = 1.0
+    connect_timeout_s: float = 30.0
+
+    def __post_init__(self) -> None:
+        agents = tuple(self.formation.agents) if self.agents is None else tuple(int(a) for a in self.agents)
+        unknown = [a for a in agents if a not in self.formation.agents]
+        if unknown or not agents:
+            raise ValueError(f"agents {unknown or agents} are not in the formation {self.formation.agents}")
+        missing = [a for a in agents if a not in self.ports]
+        if missing:
+            raise ValueError(f"no vehicle port for agent(s) {missing}")
+        object.__setattr__(self, "agents", agents)
+        if not (math.isfinite(self.duration_s) and self.duration_s > 0):
+            raise ValueError(f"duration must be > 0 s, got {self.duration_s}")
+        if not 0 < self.stale_after_samples < self.hold_after_samples:
+            raise ValueError("need 0 < stale_after_samples < hold_after_samples")
+        object.__setattr__(self, "follower", replace(self.follower, info=self.info))
+
+
+class FormationService:
+    """Connect, arm, offboard, fly the scenario, hold/land; ``run()`` blocks until done."""
+
+    def __init__(self, config: ServiceConfig) -> None:
+        self.config = c = config
+        self.T = c.leader.sample_s
+        self.formation = c.formation
+        self.info = c.info
+        self.leader_id = c.formation.leader
+        self.hosted = c.agents
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._actions: queue.Queue[Action] = queue.Queue()
+        self.phase = Phase.IDLE
+        self.latency_s: list[float] = []
+        self.stale_events: list[tuple[float, int, int]] = []  # (t_sim, follower, neighbour)
+        self.held_followers: set[int] = set()
+        self.keepalives = 0
+        self._stale: dict[int, set[int]] = {}
+        self._last: dict[int, dict] = {}  # per agent: solve_s, error_m, target for viewers
+        self._build_agents()
+        self.links: dict[int, MavlinkLink] = {}
+        self.bus = ZenohBus(c.bus)
+        self._ports: dict = {}
+        self._out: RunLogWriter | None = None
+        self._lat_file = None
+        self._steps = 0
+        self._setpoints: dict[int, tuple] = {}  # sysid -> (kind, args) last sent, for the keep-alive
+        self._sp_lock = threading.Lock()
+
+    # ------------------------------------------------------------ set-up
+    def _build_agents(self) -> None:
+        c = self.config
+        fcfg = replace(c.follower, info=self.info)
+        self.leader = LeaderAgent(self.leader_id, c.params, c.reference, self.info, c.leader) \
+            if self.leader_id in self.hosted else None
+        self.followers = {i: FollowerAgent(i, c.params, self.formation.offsets(i), fcfg)
+                          for i in self.formation.followers if i in self.hosted}
+
+    def request_stop(self) -> None:
+        """Safe from a signal handler: the loop lands/holds the vehicles and returns."""
+        self._stop.set()
+
+    def handle_command(self, cmd: Command) -> tuple[ReplyStatus, str]:
+        """The Zenoh queryable's handler: decide under the lock, queue the action."""
+        with self._lock:
+            snap = self.links[self.leader_id].telemetry() if self.leader_id in self.links else None
+            leader_z = float(snap.p_enu_m[2]) if snap is not None else math.nan
+            on_ground = all((s := l.telemetry()) is not None and s.landed_state is LandedState.ON_GROUND
+                            for l in self.links.values())
+            ctx = CommandContext(self.formation, self.info, leader_z, on_ground, tuple(self.followers))
+            d = decide(self.phase, cmd, ctx)
+            if d.accepted:
+                self.phase = d.phase
+                if d.action is not None:
+                    self._actions.put(d.action)
+        log.info("command %s: %s (%s)", cmd.code.name, d.status.name, d.message)
+        return d.status, d.message
+
+    def _connect(self) -> None:
+        c = self.config
+        lcfg = LinkConfig(sim_rate_hint=c.speedup_hint)
+        for s in self.hosted:
+            if c.log_dir is not None:
+                link = RecordingLink(s, c.ports[s], config=lcfg, params=c.params,
+                                     tlog=TlogWriter(Path(c.log_dir) / f"vehicle-{s}.tlog"))
+            else:
+                link = MavlinkLink(s, c.ports[s], config=lcfg, params=c.params)
+            self.links[s] = link
+        deadline = time.monotonic() + c.connect_timeout_s
+        for s, link in self.links.items():
+            link.wait_connected(max(0.1, deadline - time.monotonic()))
+            link.wait_telemetry_after(-1.0, max(0.1, deadline - time.monotonic()))
+        log.info("connected to vehicles %s", sorted(self.links))
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """One solve of each hosted agent on the start state, then forgotten: the first call
+        of a solver costs tens of ms (allocation, caches), which would otherwise land on the
+        first control step after OFFBOARD entry."""
+        c = self.config
+        views = {s: view_of(l.telemetry(), c.model) for s, l in self.links.items()}
+        if self.leader is not None:
+            self.leader.mpc.solve(leader_state(views[self.leader_id]),
+                                  c.reference.stacked(0.0, self.T, c.leader.horizon))
+            self.leader.mpc.reset()
+
+    def _open_bus(self) -> None:
+        self.bus.open()
+        self.bus.subscribe_states(None)
+        self.bus.watch_alive()
+        for s in self.hosted:
+            self._ports[s] = self.bus.declare_agent(s, Role.LEADER if s == self.leader_id else Role.FOLLOWER)
+        if self.leader_id in self.hosted:  # the leader's process serves the viewers' commands
+            self.bus.serve_commands(self.handle_command)
+            self.bus.declare_presence(Role.SERVICE, 0)
+
+    # ------------------------------------------------------------ run
+    def run(self) -> int:
+        """Fly until the scenario ends (then hold or land) or ``request_stop``; exit code."""
+        c = self.config
+        try:
+            self._open_bus()
+            self._connect()
+            if c.log_dir is not None:
+                self._out = RunLogWriter(Path(c.log_dir) / "run.csv")
+                self._lat_file = open(Path(c.log_dir) / "latency.csv", "w", buffering=1)
+                self._lat_file.write("t_s,sysid,latency_ms\n")
+            threading.Thread(target=self._telemetry_loop, name="viewer-telemetry", daemon=True).start()
+            if c.autostart:
+                self._autostart()
+            self._loop()
+            return 0
+        finally:
+            self._shutdown()
+
+    def _autostart(self) -> None:
+        if self.leader is None:  # a follower-only process starts when its leader is heard
+            log.info("waiting for the leader's state on the bus")
+            while not self._stop.is_set() and self.bus.latest_state(self.leader_id) is None:
+                self._stop.wait(0.05)
+        with self._lock:
+            self.phase = Phase.RUNNING
+        self._actions.put(Action(ActionKind.START))
+
+    def _loop(self) -> None:
+        n_steps = int(math.floor(self.config.duration_s / self.T + 1e-9)) + 1
+        self._k_ref = 0  # scenario steps flown (the reference clock; paused while held)
+        self._t_next: float | None = None
+        while not self._stop.is_set():
+            try:
+                action = self._actions.get(timeout=0.0 if self.phase is Phase.RUNNING else 0.05)
+                self._execute(action)
+                continue
+            except queue.Empty:
+                pass
+            if self.phase is Phase.RUNNING and self._t_next is not None:
+                self._step(self._t_next, self._k_ref * self.T)
+                self._k_ref += 1
+                self._t_next += self.T
+                if self._k_ref >= n_steps:
+                    self._finish()
+            elif self.phase is Phase.FINISHED and self.config.exit_when_done:
+                return
+
+    def _finish(self) -> None:
+        land = self.config.land_at_end
+        log.info("scenario done after %d steps: %s", self._k_ref, "landing" if land else "holding")
+        for link in self.links.values():
+            (link.land if land else (lambda l=link: l.set_mode(FlightMode.HOLD)))()
+        with self._lock:
+            self.phase = Phase.LANDING if land else Phase.FINISHED
+        if land and self.config.exit_when_done:
+            self._stop.set()
+
+    def _execute(self, a: Action) -> None:
+        log.info("action %s", a.kind.name)
+        k = a.kind
+        try:
+            if k is ActionKind.ARM:
+                for link in self.links.values():
+                    link.arm()
+            elif k is ActionKind.TAKEOFF:
+                for link in self.links.values():
+                    link.takeoff(a.altitude_m)
+            elif k in (ActionKind.START, ActionKind.RESUME):
+                self._enter_offboard(arm=k is ActionKind.START)
+            elif k is ActionKind.HOLD:
+                for link in self.links.values():
+                    link.set_mode(FlightMode.HOLD)
+                self._t_next = None
+            elif k is ActionKind.LAND:
+                for link in self.links.values():
+                    link.land()
+                self._t_next = None
+            elif k is ActionKind.DISARM:
+                for link in self.links.values():
+                    link.disarm()
+            elif k is ActionKind.SET_INFO:
+                self.info = a.info
+                self._build_agents()
+            elif k is ActionKind.SET_FORMATION:
+                self.formation = a.formation
+                for i, agent in self.followers.items():
+                    agent.mpc.set_offsets(self.formation.offsets(i))
+        except Exception as e:  # a refused MAVLink command: report, keep the service up
+            log.error("action %s failed: %s", k.name, e)
+
+    def _enter_offboard(self, arm: bool) -> None:
+        """Arm, stream a first setpoint, then switch to OFFBOARD (as PX4 requires)."""
+        p = self.config.params
+        for s, link in self.links.items():
+            if arm:
+                link.arm()
+            snap = link.telemetry()
+            air = snap is not None and snap.landed_state is not LandedState.ON_GROUND
+            if s == self.leader_id:
+                self._send_rotors(s, np.full(4, p.hover_omega_rad_s if air else p.omega_min_rad_s))
+            else:
+                self._send_attitude(s, np.array([1.0, 0.0, 0.0, 0.0]), p.mass_kg * p.g_m_s2 if air else 0.0)
+            link.set_mode(FlightMode.OFFBOARD)
+        self.held_followers.clear()
+        t_now = max(l.telemetry().t_sim_s for l in self.links.values())
+        self._t_next = t_now
+        log.info("OFFBOARD: scenario step %d at t_sim = %.3f s", self._k_ref, t_now)
+
+    # ------------------------------------------------------------ one control step
+    def _latency_hat(self) -> float:
+        if not self.config.compensate_latency or not self.latency_s:
+            return 0.0
+        return min(float(np.median(self.latency_s[-20:])), self.T)  # a burst of lag is not a model
+
+    def _step(self, t_k: float, t_ref: float) -> None:
+        snaps = {s: link.wait_telemetry_after(t_k - 1e-6, 5.0 + 5.0 * self.T) for s, link in self.links.items()}
+        views = {s: view_of(sn, self.config.model) for s, sn in snaps.items()}
+        heard: dict[int, NeighbourData] = {j: neighbour_data(m, self.info) for j, m in self.bus.latest_states().items()}
+        if self._k_ref == 0:  # before anyone published: neighbours at rest (as offline)
+            for s, v in views.items():
+                heard.setdefault(s, initial_neighbour_data(s, v, t_k, self.T, self.config.follower.horizon, self.info))
+        lat = self._latency_hat()
+        published: dict[int, tuple] = {}
+        lead_view = views.get(self.leader_id)
+        yaw_ref = float(self.config.reference.stacked(t_ref + lat, self.T, 1)[0, 5])
+        ls = None
+        if self.leader is not None:
+            dt = snaps[self.leader_id].t_sim_s - t_k + lat
+            rotors = snaps[self.leader_id].rotor_rad_s
+            last_w = self._last.get(self.leader_id, {}).get(
+                "omega", np.array(rotors) if rotors is not None else np.zeros(4))
+            pv = predict_leader_view(lead_view, last_w, dt, self.config.params, self.config.model)
+            try:
+                ls = self.leader.step(t_k, pv, time.perf_counter, t_ref_s=t_ref + dt)
+            except ValueError as e:  # e.g. a non-finite plan: the keep-alive holds the last setpoint
+                log.error("leader P1 at t = %.2f s failed: %s; re-initialising P1", t_ref, e)
+                self.leader.mpc.reset()
+                ls = None
+        if self.leader is not None and ls is not None:
+            ls_pub = NeighbourData.publish(self.leader_id, translational_state(lead_view), ls.published.u_plan,
+                                           t_k, self.info)
+            self._send_rotors(self.leader_id, ls.omega_rad_s)
+            self._note_latency(t_k, self.leader_id, snaps[self.leader_id].t_sim_s)
+            yaw_ref = float(ls.euler_ref_rad[2])
+            err = float(np.linalg.norm(lead_view.p_enu_m - ls.p_ref_enu_m))
+            self._last[self.leader_id] = {"omega": ls.omega_rad_s, "solve_s": ls.solve_s, "error_m": err,
+                                          "target": ls.p_ref_enu_m}
+            published[self.leader_id] = (ls_pub, ("leader", ls.p_ref_enu_m, ls.euler_ref_rad, err,
+                                                  angle_error_rad(lead_view.euler_rad, ls.euler_ref_rad),
+                                                  ls.solve_s, ls.result.status.name, ls.result.fallback))
+        p_lead = lead_view.p_enu_m if lead_view is not None else \
+            (heard[self.leader_id].x_tr[:3] if self.leader_id in heard else np.full(3, math.nan))
+        for i, agent in self.followers.items():
+            if i in self.held_followers or not self._fresh_enough(i, agent, heard, t_k):
+                continue
+            v = views[i]
+            dt = snaps[i].t_sim_s - t_k + lat
+            u_last = self._last.get(i, {}).get("u_tr", np.zeros(3))
+            fs = agent.step(t_k, predict_translational_view(v, u_last, dt), heard, yaw_ref, time.perf_counter,
+                            now_s=t_k)
+            self._send_attitude(i, fs.q_wxyz_enu_flu, fs.thrust_n)
+            self._note_latency(t_k, i, snaps[i].t_sim_s)
+            target = p_lead + self.formation.slot(i)
+            err = float(np.linalg.norm(v.p_enu_m - target))
+            att = angle_error_rad(v.euler_rad, lead_view.euler_rad) if lead_view is not None else math.nan
+            self._last[i] = {"u_tr": fs.result.u_tr, "solve_s": fs.solve_s, "error_m": err, "target": target}
+            pub = NeighbourData.publish(i, translational_state(v), fs.result.plan, t_k, self.info)
+            published[i] = (pub, ("follower", target, fs.euler_ref_rad, err, att, fs.solve_s,
+                                  fs.result.status.name, fs.result.fallback))
+        for s, (pub, row) in published.items():  # publish after every solve: k-1 data for all
+            nbytes = self._ports[s].publish_state(_WIRE[self.info], pub.t_s, pub.x_tr, pub.u_plan)
+            if self._out is not None:
+                sn = snaps[s]
+                w = np.array(sn.rotor_rad_s) if sn.rotor_rad_s is not None else np.full(4, math.nan)
+                self._out.write(make_row(t_ref, s, row[0], views[s], w, float(np.min(w)), float(np.max(w)),
+                                         row[1], row[2], row[3], row[4], row[5], math.nan, row[6], row[7], nbytes))
+        if self._out is not None:
+            self._out.flush_step()
+        self._steps += 1
+
+    def _send_rotors(self, s: int, omega: np.ndarray) -> None:
+        p = self.config.params
+        w = np.clip(omega, p.omega_min_rad_s, p.omega_max_rad_s)
+        with self._sp_lock:
+            self.links[s].send_rotor_speeds(w)
+            self._setpoints[s] = ("rotor", w, time.monotonic())
+
+    def _send_attitude(self, s: int, q: np.ndarray, thrust_n: float) -> None:
+        f = min(max(0.0, thrust_n), self.config.params.thrust_max_n)
+        with self._sp_lock:
+            self.links[s].send_attitude(q, f)
+            self._setpoints[s] = ("att", (q, f), time.monotonic())
+
+    def _keep_alive(self) -> None:
+        """Re-send a vehicle's last setpoint when none went out for a quarter of the onboard
+        offboard timeout (0.5 s sim): a slow solve on a loaded machine then delays a
+        setpoint instead of dropping the vehicle into its HOLD failsafe (PX4 practice:
+        offboard setpoints stream continuously)."""
+        if self.phase is not Phase.RUNNING:
+            return
+        now = time.monotonic()
+        max_age_wall = 0.125 / max(0.1, self.config.speedup_hint)
+        with self._sp_lock:
+            for s, (kind, arg, t) in list(self._setpoints.items()):
+                if now - t < max_age_wall or s in self.held_followers:
+                    continue
+                if kind == "rotor":
+                    self.links[s].send_rotor_speeds(arg)
+                else:
+                    self.links[s].send_attitude(*arg)
+                self._setpoints[s] = (kind, arg, now)
+                self.keepalives += 1
+
+    def _note_latency(self, t_k: float, sysid: int, t_sample_s: float) -> None:
+        now = self.links[sysid].sim_time_now_estimate()
+        if now is None:
+            return
+        lat = max(0.0, now - t_sample_s)
+        self.latency_s.append(lat)
+        if self._lat_file is not None:
+            self._lat_file.write(f"{t_k!r},{sysid},{1e3 * lat!r}\n")
+
+    def _fresh_enough(self, i: int, agent: FollowerAgent, heard: Mapping[int, NeighbourData], t_k: float) -> bool:
+        """Staleness by sim-time age: report past stale_after, HOLD the follower past hold_after."""
+        c, stale_now = self.config, set()
+        worst = 0.0
+        for j in agent.neighbours:
+            age = t_k - heard[j].t_s if j in heard else math.inf
+            worst = max(worst, age)
+            if age > c.stale_after_samples * self.T + 1e-9:
+                stale_now.add(j)
+        for j in stale_now - self._stale.get(i, set()):
+            log.warning("follower %d: neighbour %d stale (age %.2f s sim > %.2f s): extrapolating its plan",
+                        i, j, t_k - heard[j].t_s if j in heard else math.inf, c.stale_after_samples * self.T)
+            self.stale_events.append((t_k, i, j))
+        self._stale[i] = stale_now
+        if worst > c.hold_after_samples * self.T + 1e-9:
+            log.error("follower %d: neighbour data %.2f s old (> %.2f s): HOLD", i, worst,
+                      c.hold_after_samples * self.T)
+            self.held_followers.add(i)
+            try:
+                self.links[i].set_mode(FlightMode.HOLD)
+            except Exception as e:
+                log.error("follower %d: HOLD failed: %s", i, e)
+            return False
+        return j_all_known(agent, heard)
+
+    # ------------------------------------------------------------ viewers and shutdown
+    def _telemetry_loop(self) -> None:
+        n = 0
+        while not self._stop.wait(0.02):
+            try:
+                self._keep_alive()
+            except Exception as e:  # e.g. a closed link at shutdown
+                log.debug("keep-alive: %s", e)
+            n += 1
+            if n % 5:
+                continue
+            for s, link in list(self.links.items()):
+                snap = link.telemetry()
+                if snap is None or s not in self._ports:
+                    continue
+                last = self._last.get(s, {})
+                fs = codec.Failsafe.NEIGHBOUR_STALE if (self._stale.get(s) or s in self.held_followers) \
+                    else codec.Failsafe.NONE
+                try:
+                    self._ports[s].publish_telemetry(viewer_telemetry(
+                        snap, Role.LEADER if s == self.leader_id else Role.FOLLOWER, fs, last.get("solve_s"),
+                        last.get("error_m"), last.get("target")))
+                except (RuntimeError, ValueError) as e:
+                    log.debug("telemetry of %d not sent: %s", s, e)
+
+    def _shutdown(self) -> None:
+        c = self.config
+        interrupted = self._stop.is_set() and self.phase in (Phase.RUNNING, Phase.HELD)
+        if interrupted:
+            for s, link in self.links.items():
+                snap = link.telemetry()
+                if snap is None or not snap.armed:
+                    continue
+                try:
+                    link.land() if c.land_on_exit else link.set_mode(FlightMode.HOLD)
+                except Exception as e:
+                    log.error("vehicle %d: %s on exit failed: %s", s, "LAND" if c.land_on_exit else "HOLD", e)
+        self._stop.set()
+        if self._out is not None:
+            self._out.close()
+            if self._steps:
+                self._write_metrics()
+        if self._lat_file is not None:
+            self._lat_file.close()
+        for link in self.links.values():
+            link.close()
+        self.bus.close()
+
+    def _write_metrics(self) -> None:
+        c = self.config
+        rlog = read_run_log(Path(c.log_dir) / "run.csv")
+        if self.leader_id not in rlog.vehicles:
+            return
+        lat = np.array(self.latency_s) * 1e3
+        metrics = compute_metrics(
+            rlog, scenario=c.scenario_name, info=self.info.value, duration_s=c.duration_s,
+            omega_limits_rad_s=(c.params.omega_min_rad_s, c.params.omega_max_rad_s),
+            extra={"live": True, "control_steps": self._steps, "latency_ms": summary_ms(lat),
+                   "stale_events": len(self.stale_events), "held_followers": sorted(self.held_followers),
+                   "latency_compensation": c.compensate_latency})
+        write_metrics(Path(c.log_dir) / "metrics.json", metrics)
+
+
+def j_all_known(agent: FollowerAgent, heard: Mapping[int, NeighbourData]) -> bool:
+    """Every neighbour has been heard at least once (else the follower waits)."""
+    return all(j in heard for j in agent.neighbours)

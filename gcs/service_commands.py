@@ -1,0 +1,176 @@
+"""What the formation service does with a viewer's command: a small, pure state machine.
+
+:func:`decide` takes the service's :class:`Phase`, the command and a :class:`CommandContext`
+(formation and where things are) and returns a :class:`Decision`: accepted or refused, a
+message for the viewer, the phase to enter and the :class:`Action` the control thread will
+carry out. It has no I/O and no clock, so every accept/refuse rule is a unit test. The
+service calls it on the Zenoh thread under its lock (so two quick commands see one
+consistent phase) and queues the action for its control thread (flying happens there).
+
+Phases:
+
+============  =======================================================================
+IDLE          connected, disarmed on the ground
+ARMED         armed (on the ground, or after TAKEOFF holding in the air), no scenario
+RUNNING       the scenario runs: agents send setpoints every T
+HELD          the scenario is paused, every vehicle in HOLD (RESUME continues it)
+FINISHED      the scenario ran for its duration; vehicles hold (or land)
+LANDING       LAND sent to every vehicle
+============  =======================================================================
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+from typing import Mapping
+
+import numpy as np
+
+from gcs.control.follower_mpc import InfoPattern
+from gcs.control.formation import Formation
+from gcs.links.codec import InfoPattern as WireInfo
+from gcs.links.command_codec import Command, CommandCode, ReplyStatus
+
+__all__ = ["Phase", "ActionKind", "Action", "CommandContext", "Decision", "decide", "MIN_SLOT_GAP_M"]
+
+MIN_SLOT_GAP_M = 0.5  # a new slot closer than this to another agent's slot is refused
+
+
+class Phase(enum.Enum):
+    IDLE = "idle"
+    ARMED = "armed"
+    RUNNING = "running"
+    HELD = "held"
+    FINISHED = "finished"
+    LANDING = "landing"
+
+
+class ActionKind(enum.Enum):
+    ARM = "arm"
+    TAKEOFF = "takeoff"
+    START = "start"
+    HOLD = "hold"
+    RESUME = "resume"
+    LAND = "land"
+    DISARM = "disarm"
+    SET_INFO = "set_info"
+    SET_FORMATION = "set_formation"
+
+
+@dataclass(frozen=True)
+class Action:
+    kind: ActionKind
+    altitude_m: float | None = None
+    info: InfoPattern | None = None
+    formation: Formation | None = None
+
+
+@dataclass(frozen=True)
+class CommandContext:
+    """What the rules need to know besides the phase."""
+
+    formation: Formation
+    info: InfoPattern
+    leader_z_m: float  # the leader's height now (ENU), for the below-ground check
+    all_on_ground: bool = True
+    followers_here: tuple[int, ...] = field(default=())  # followers this service flies (all if empty)
+
+
+@dataclass(frozen=True)
+class Decision:
+    status: ReplyStatus
+    message: str
+    phase: Phase
+    action: Action | None = None
+
+    @property
+    def accepted(self) -> bool:
+        return self.status is ReplyStatus.ACCEPTED
+
+
+def _refuse(phase: Phase, why: str) -> Decision:
+    return Decision(ReplyStatus.REFUSED, why, phase)
+
+
+def _accept(phase: Phase, msg: str, action: Action | None) -> Decision:
+    return Decision(ReplyStatus.ACCEPTED, msg, phase, action)
+
+
+_WHEN = {  # code -> phases in which it is accepted
+    CommandCode.ARM_ALL: {Phase.IDLE, Phase.ARMED},
+    CommandCode.TAKEOFF: {Phase.ARMED},
+    CommandCode.START: {Phase.IDLE, Phase.ARMED},
+    CommandCode.HOLD: {Phase.RUNNING},
+    CommandCode.RESUME: {Phase.HELD},
+    CommandCode.LAND: {Phase.ARMED, Phase.RUNNING, Phase.HELD, Phase.FINISHED},
+    CommandCode.DISARM: {Phase.ARMED, Phase.FINISHED, Phase.LANDING, Phase.IDLE},
+    CommandCode.SET_INFO_PATTERN: {Phase.IDLE, Phase.ARMED, Phase.HELD, Phase.FINISHED},
+    CommandCode.SET_OFFSET: {Phase.IDLE, Phase.ARMED, Phase.RUNNING, Phase.HELD, Phase.FINISHED},
+}
+
+
+def decide(phase: Phase, cmd: Command, ctx: CommandContext) -> Decision:
+    """Accept or refuse ``cmd`` in ``phase``; never raises on a well-formed command."""
+    code = cmd.code
+    if code is CommandCode.SET_SPEEDUP:
+        return _refuse(phase, "SET_SPEEDUP is not supported live: the vehicles' simulated clock "
+                              "runs at the speed-up they were launched with (restart with --speedup)")
+    if code is CommandCode.SET_SCENARIO:
+        return _refuse(phase, "SET_SCENARIO is not supported live: restart the service with --scenario")
+    allowed = _WHEN.get(code)
+    if allowed is None:
+        return _refuse(phase, f"unsupported command {code.name}")
+    if phase not in allowed:
+        return _refuse(phase, f"{code.name} refused in phase {phase.name} (allowed in "
+                              f"{', '.join(sorted(p.name for p in allowed))})")
+    if code is CommandCode.ARM_ALL:
+        return _accept(Phase.ARMED, "arming every vehicle", Action(ActionKind.ARM))
+    if code is CommandCode.TAKEOFF:
+        return _accept(Phase.ARMED, f"takeoff to {cmd.altitude_m:g} m", Action(ActionKind.TAKEOFF,
+                                                                               altitude_m=cmd.altitude_m))
+    if code is CommandCode.START:
+        return _accept(Phase.RUNNING, "starting the formation run", Action(ActionKind.START))
+    if code is CommandCode.HOLD:
+        return _accept(Phase.HELD, "holding every vehicle; RESUME continues the scenario",
+                       Action(ActionKind.HOLD))
+    if code is CommandCode.RESUME:
+        return _accept(Phase.RUNNING, "resuming the scenario", Action(ActionKind.RESUME))
+    if code is CommandCode.LAND:
+        return _accept(Phase.LANDING, "landing every vehicle", Action(ActionKind.LAND))
+    if code is CommandCode.DISARM:
+        if not ctx.all_on_ground:
+            return _refuse(phase, "DISARM refused: a vehicle is in the air (LAND first)")
+        return _accept(Phase.IDLE, "disarming every vehicle", Action(ActionKind.DISARM))
+    if code is CommandCode.SET_INFO_PATTERN:
+        info = InfoPattern.FULL if cmd.info is WireInfo.FULL else InfoPattern.LIMITED
+        return _accept(phase, f"information pattern {info.value} "
+                              f"(P{2 if info is InfoPattern.FULL else 3}) from the next run step",
+                       Action(ActionKind.SET_INFO, info=info))
+    return _set_offset(phase, cmd, ctx)
+
+
+def _set_offset(phase: Phase, cmd: Command, ctx: CommandContext) -> Decision:
+    """d_i (slot relative to the leader): refused below ground, within MIN_SLOT_GAP_M of
+    another slot, or when the formation's other edges would disagree with it."""
+    f, i = ctx.formation, cmd.target_sysid
+    d = np.asarray(cmd.offset_enu_m, dtype=float)
+    if i not in f.followers:
+        return _refuse(phase, f"SET_OFFSET: {i} is not a follower (followers: {list(f.followers)})")
+    if ctx.followers_here and i not in ctx.followers_here:
+        return _refuse(phase, f"SET_OFFSET: follower {i} is not flown by this service")
+    if not math.isfinite(ctx.leader_z_m) or ctx.leader_z_m + d[2] < 0.0:
+        return _refuse(phase, f"SET_OFFSET refused: slot height {ctx.leader_z_m + d[2]:.2f} m "
+                              f"(leader at {ctx.leader_z_m:.2f} m + d_z {d[2]:g} m) is below the ground")
+    slots: Mapping[int, np.ndarray] = f.slots()
+    for a, s in slots.items():
+        if a != i and float(np.linalg.norm(d - s)) < MIN_SLOT_GAP_M:
+            return _refuse(phase, f"SET_OFFSET refused: slot {d.tolist()} is within {MIN_SLOT_GAP_M} m of "
+                                  f"agent {a}'s slot {np.round(s, 3).tolist()}")
+    try:
+        new = f.with_offsets(i, {j: d - slots[j] for j in f.neighbours(i)})
+    except ValueError as e:
+        return _refuse(phase, f"SET_OFFSET refused: {e}")
+    return _accept(phase, f"follower {i} slot set to {d.tolist()} m (ENU, from the leader)",
+                   Action(ActionKind.SET_FORMATION, formation=new))

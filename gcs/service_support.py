@@ -1,0 +1,94 @@
+"""Pure helpers of the formation service (``gcs.service``): telemetry -> model views, the
+latency-compensating state prediction, bus messages -> NeighbourData, viewer telemetry.
+
+No sockets and no clocks here; the service passes times in.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from gcs.agents import leader_state
+from gcs.control.follower_mpc import InfoPattern, NeighbourData
+from gcs.links.codec import Failsafe, StateFull, StateLimited, Telemetry, WireMode
+from gcs.links.keys import Role
+from gcs.links.mavlink_telemetry import FlightMode, LandedState, VehicleTelemetry
+from vehicles import frames
+from vehicles.dynamics import DynamicsModel, KinematicView, paper_derivative, view
+from vehicles.integrators import rk4_step
+from vehicles.params import QuadParams
+
+__all__ = ["view_of", "predict_leader_view", "predict_translational_view", "neighbour_data",
+           "viewer_telemetry", "wire_mode"]
+
+
+def view_of(snap: VehicleTelemetry, model: DynamicsModel) -> KinematicView:
+    """The model's view of a telemetry snapshot. The PAPER model's vehicle reports its Euler
+    rates as body rates (``KinematicView`` convention), so its view carries no rotor speeds
+    (``leader_state`` then takes the rates as they are); the rigid-body one converts."""
+    rotors = None if model is DynamicsModel.PAPER else \
+        (np.array(snap.rotor_rad_s) if snap.rotor_rad_s is not None else np.zeros(4))
+    return KinematicView(np.array(snap.p_enu_m), np.array(snap.v_enu_m_s), np.array(snap.euler_rad),
+                         np.array(snap.q_wxyz), np.array(snap.w_flu_rad_s), rotors)
+
+
+def predict_leader_view(v: KinematicView, omega_rad_s: np.ndarray, dt_s: float, p: QuadParams,
+                        model: DynamicsModel) -> KinematicView:
+    """The leader's state ``dt_s`` after ``v`` under the rotor speeds being applied (eq. (1)-(4),
+    RK4, rotor lag neglected). Only the PAPER model's 12 states are predicted in full; for the
+    rigid-body model position and velocity are extrapolated at constant velocity."""
+    if dt_s <= 0.0:
+        return v
+    if model is not DynamicsModel.PAPER:
+        return predict_translational_view(v, np.zeros(3), dt_s)
+    x = leader_state(v)
+    steps = max(1, int(math.ceil(dt_s / 0.02)))
+    h = dt_s / steps
+    w = np.asarray(omega_rad_s, dtype=float)
+    for _ in range(steps):
+        x = rk4_step(lambda xx, uu: paper_derivative(xx, uu, p), x, w, h)
+    return view(DynamicsModel.PAPER, x)
+
+
+def predict_translational_view(v: KinematicView, u_tr_m_s2: np.ndarray, dt_s: float) -> KinematicView:
+    """x_tr ``dt_s`` later under a constant acceleration (the follower's commanded u_tr)."""
+    if dt_s <= 0.0:
+        return v
+    u = np.asarray(u_tr_m_s2, dtype=float)
+    p = v.p_enu_m + v.v_enu_m_s * dt_s + 0.5 * u * dt_s * dt_s
+    return KinematicView(p, v.v_enu_m_s + u * dt_s, v.euler_rad, v.q_wxyz, v.w_flu_rad_s, v.rotor_rad_s)
+
+
+def neighbour_data(msg: StateFull | StateLimited, info: InfoPattern) -> NeighbourData:
+    """A decoded state message as the follower MPC takes it (a P2 plan or P3 first input)."""
+    if isinstance(msg, StateFull):
+        plan = np.array(msg.plan_tr_m_s2) if info is InfoPattern.FULL else np.array(msg.u_tr_first_m_s2)
+    else:
+        plan = np.array(msg.u_tr_first_m_s2)
+    return NeighbourData(msg.sysid, np.array(msg.x_tr), plan, msg.t_sim_s)
+
+
+def wire_mode(snap: VehicleTelemetry) -> WireMode:
+    if snap.mode is FlightMode.OFFBOARD:
+        return WireMode.OFFBOARD
+    if snap.mode is FlightMode.TAKEOFF:
+        return WireMode.TAKEOFF
+    if snap.mode is FlightMode.LAND:
+        return WireMode.LAND
+    if snap.mode is FlightMode.HOLD:
+        return WireMode.ON_GROUND if snap.landed_state is LandedState.ON_GROUND else WireMode.HOLD
+    return WireMode.UNKNOWN
+
+
+def viewer_telemetry(snap: VehicleTelemetry, role: Role, failsafe: Failsafe, solve_s: float | None,
+                     error_m: float | None, target_enu_m) -> Telemetry:
+    q = frames.quat_normalize(np.asarray(snap.q_wxyz, dtype=float))
+    rotors = snap.rotor_rad_s if snap.rotor_rad_s is not None else np.zeros(4)
+    return Telemetry(snap.sysid, 0, snap.t_sim_s, role, wire_mode(snap), bool(snap.armed), failsafe,
+                     tuple(snap.p_enu_m), tuple(float(c) for c in q), tuple(snap.v_enu_m_s),
+                     tuple(max(0.0, float(w)) for w in rotors),
+                     solve_s if solve_s is None or math.isfinite(solve_s) else None,
+                     error_m if error_m is None or math.isfinite(error_m) else None,
+                     None if target_enu_m is None else tuple(float(c) for c in target_enu_m))
