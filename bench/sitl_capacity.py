@@ -43,28 +43,11 @@ import psutil
 os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import common  # noqa: E402
 
+from sitl.launcher import free_base_port  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 SETTLE_LAG_S = 0.1
 ATTITUDE, SYSTEM_TIME = common.MAVLINK_MSG_ID_ATTITUDE, common.MAVLINK_MSG_ID_SYSTEM_TIME
-
-
-def free_base_port(n: int) -> int:
-    for _ in range(200):
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-            probe.bind(("127.0.0.1", 0))
-            base = probe.getsockname()[1] - 1
-        socks = []
-        try:
-            for k in range(1, n + 1):
-                socks.append(socket.socket(socket.AF_INET, socket.SOCK_DGRAM))
-                socks[-1].bind(("127.0.0.1", base + k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free run of ports")
 
 
 def sim_times_ms(data: bytes) -> list[tuple[int, int]]:

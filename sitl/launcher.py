@@ -47,7 +47,7 @@ from vehicles.dynamics import DynamicsModel  # noqa: E402
 
 __all__ = ["ExitCode", "SwarmConfig", "VehicleExit", "SwarmError", "PortInUseError",
            "VehicleExitedError", "NotReadyError", "SwarmInterrupted", "HeartbeatWatcher",
-           "Swarm", "default_ready_timeout_s", "run"]
+           "Swarm", "default_ready_timeout_s", "free_base_port", "run"]
 
 log = logging.getLogger(__name__)
 
@@ -215,6 +215,18 @@ def _is_heartbeat(data: bytes) -> bool:
     if len(data) >= 10 and data[0] == 0xFD:
         return data[7] == 0 and data[8] == 0 and data[9] == 0
     return len(data) >= 6 and data[0] == 0xFE and data[5] == 0
+
+
+def free_base_port(n_vehicles: int, host: str = "127.0.0.1") -> int:
+    """A base port whose base+1..base+n are all free UDP ports right now (for tests, benches)."""
+    for _ in range(200):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+            probe.bind((host, 0))
+            base = probe.getsockname()[1] - 1
+        if base >= 1024 and base + n_vehicles <= 65535 and all(
+                _port_is_free(base + k, host) for k in range(1, n_vehicles + 1)):
+            return base
+    raise SwarmError(f"found no run of {n_vehicles} free UDP ports on {host}")
 
 
 def _port_is_free(port: int, host: str = "127.0.0.1") -> bool:

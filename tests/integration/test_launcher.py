@@ -19,36 +19,13 @@ from pathlib import Path
 import psutil
 import pytest
 
-from sitl.launcher import ExitCode, Swarm, SwarmConfig, VehicleExitedError
+from sitl.launcher import ExitCode, Swarm, SwarmConfig, VehicleExitedError, free_base_port
 from sitl.scenarios import grid_starts
 
 pytestmark = pytest.mark.integration
 
 READY_TIMEOUT_S = 90.0  # the machine is shared: generous, never a timing assertion
 REPO = Path(__file__).resolve().parents[2]
-
-
-def free_base_port(n: int) -> int:
-    """A base port whose base+1..base+n are all free UDP ports on 127.0.0.1 right now."""
-    for _ in range(200):
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-            probe.bind(("127.0.0.1", 0))
-            base = probe.getsockname()[1] - 1
-        if base < 1024 or base + n > 65535:
-            continue
-        socks = []
-        try:
-            for k in range(1, n + 1):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError(f"no run of {n} free UDP ports found")
 
 
 def gone(pid: int) -> bool:
@@ -74,7 +51,7 @@ class SitlProcess:
     """``mavswarm sitl`` as a subprocess; stdout read line by line with a deadline."""
 
     def __init__(self, args: list[str], tmp_path: Path):
-        self.stderr_path = tmp_path / "sitl.stderr"
+        self.stderr_path = tmp_path / f"sitl-{len(list(tmp_path.glob('sitl-*.stderr')))}.stderr"
         self._stderr = open(self.stderr_path, "wb")
         self.proc = subprocess.Popen([sys.executable, "-m", "mavswarm", "sitl", *args],
                                      cwd=REPO, stdout=subprocess.PIPE, stderr=self._stderr,
@@ -115,7 +92,11 @@ class SitlProcess:
         return self.stderr_path.read_text(errors="replace")
 
     def close(self) -> None:
-        kill_tree(self.proc, self.children)
+        try:
+            now = psutil.Process(self.proc.pid).children(recursive=True)
+        except psutil.NoSuchProcess:
+            now = []
+        kill_tree(self.proc, self.children + now)
         self.proc.stdout.close()
         self._stderr.close()
 
@@ -146,7 +127,7 @@ def test_three_vehicles_come_up_and_all_stop():
         assert swarm.poll() == ()
     assert all(gone(pid) for pid in pids.values())
     # the ports are released again
-    assert free_base_port(3) and all(_bindable(base + k) for k in (1, 2, 3))
+    assert all(_bindable(base + k) for k in (1, 2, 3))
 
 
 def _bindable(port: int) -> bool:
