@@ -260,3 +260,16 @@ def test_sitl_command_refuses_a_busy_port(sitl):
         assert p.proc.wait(60) == ExitCode.PORT_IN_USE
     assert f"{base + 2} (sysid 2)" in p.stderr()
     assert not any(line.startswith("STARTED") for line in p.rest())
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="PR_SET_PDEATHSIG is Linux-only")
+def test_vehicles_die_with_a_killed_launcher(sitl):
+    """Even SIGKILL of ``mavswarm sitl`` (no clean-up possible) leaves no vehicle behind."""
+    p = sitl("--vehicles", "2", "--base-port", str(free_base_port(2)), "--log-level", "WARNING")
+    p.wait_line("ALL READY", READY_TIMEOUT_S)
+    p.children = psutil.Process(p.proc.pid).children(recursive=True)
+    assert len(p.children) == 2
+    p.proc.kill()
+    p.proc.wait(30)
+    _, alive = psutil.wait_procs(p.children, timeout=60)
+    assert alive == []
