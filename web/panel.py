@@ -102,7 +102,7 @@ class ControlPanel:
         with gui.add_folder("Formation"):
             self._follower = gui.add_dropdown("Follower", ("-",), initial_value="-")
             self._follower.on_update(lambda _: self._fill_offset())
-            self._off = [gui.add_number(f"Offset {a} (m)", initial_value=0.0, step=0.1)
+            self._off = [gui.add_number(f"Offset {a} (m)", initial_value=0.0, step=0.01)
                          for a in ("east", "north", "up")]
             self._button("Apply offset", self._offset_command)
             self.drag = gui.add_checkbox("Drag target slots", initial_value=False,

@@ -1,0 +1,187 @@
+"""The viewer in headless Chromium: a real ``mavswarm view`` process, a real Zenoh swarm
+(``swarm_fixture``: real payloads, real command queryable), and the page driven like a user.
+
+Viser's GUI is React (Mantine): elements are found by their label text. Readiness is always
+something observed (the viewer's printed URL, a row in the page, a command on the service
+side), polled with a deadline; never a sleep.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+
+from gcs.links.bus_config import BusConfig
+from gcs.links.codec import WireMode
+from gcs.links.command_codec import CommandCode
+from gcs.links.zenoh_bus import poll_until
+from tests.browser.swarm_fixture import SwarmFixture
+
+CHROMIUM = "/usr/bin/chromium"
+REPO = Path(__file__).resolve().parents[2]
+ARTIFACTS = REPO / "test-artifacts"
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update",
+                 "--disable-sync"]
+DEADLINE_S = 30.0
+
+pytestmark = [
+    pytest.mark.browser,
+    pytest.mark.skipif(not os.path.exists(CHROMIUM),
+                       reason=f"{CHROMIUM} is absent (apt-get install chromium)"),
+]
+
+
+def free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def swarm():
+    port = free_tcp_port()
+    fx = SwarmFixture(BusConfig(swarm="webtest", listen=(f"tcp/127.0.0.1:{port}",)), n=3)
+    fx.start()
+    fx.endpoint = f"tcp/127.0.0.1:{port}"
+    try:
+        yield fx
+    finally:
+        fx.stop()
+
+
+@pytest.fixture
+def viewer_url(swarm):
+    """``mavswarm view`` as a process; ready when it prints its URL. Stopped by PID."""
+    http_port = free_tcp_port()
+    log = tempfile.TemporaryFile(mode="w+")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mavswarm", "view", "--zenoh-connect", swarm.endpoint,
+         "--swarm", "webtest", "--port", str(http_port)],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=log, text=True)
+    try:
+        url = None
+        deadline = time.monotonic() + DEADLINE_S
+        while url is None and time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            if not line:
+                break
+            if m := re.search(r"open (http://\S+)", line):
+                url = m.group(1)
+        if url is None:
+            log.seek(0)
+            pytest.fail(f"mavswarm view printed no URL; stderr:\n{log.read()[-3000:]}")
+        yield url
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        log.close()
+
+
+@pytest.fixture
+def browser():
+    from playwright.sync_api import sync_playwright
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+def open_page(browser, url):
+    page = browser.new_page(viewport={"width": 1400, "height": 900})
+    page.set_default_timeout(DEADLINE_S * 1000)
+    page.goto(url)
+    # every vehicle has a row in the status table once telemetry has arrived
+    for s in (1, 2, 3):
+        page.locator("tbody tr").filter(has=page.locator("td", has_text=re.compile(rf"^{s}$"))) \
+            .first.wait_for()
+    return page
+
+
+def wait_for(swarm, code, pred=lambda c: True):
+    ok = poll_until(lambda: any(pred(c) for c in swarm.commands(code)), DEADLINE_S)
+    assert ok, f"the service never received {code.name}; got {swarm.commands()}"
+    return [c for c in swarm.commands(code) if pred(c)][-1]
+
+
+def set_number(page, label, value):
+    box = page.get_by_label(label, exact=True)
+    box.fill(str(value))
+    box.press("Enter")
+
+
+def test_page_shows_every_vehicle(viewer_url, browser):
+    page = open_page(browser, viewer_url)
+    rows = page.locator("tbody tr").all_inner_texts()
+    ids = {r.split()[0] for r in rows if r.split()}
+    assert {"1", "2", "3"} <= ids
+    assert "leader" in " ".join(rows) and "follower" in " ".join(rows)
+    page.get_by_text("1 leader, 2 followers").wait_for()
+
+
+def test_buttons_send_commands_and_state_follows(viewer_url, browser, swarm):
+    page = open_page(browser, viewer_url)
+    page.get_by_role("button", name="Arm all").click()
+    wait_for(swarm, CommandCode.ARM_ALL)
+    page.get_by_text("ARM_ALL accepted").first.wait_for()
+    page.get_by_role("button", name="Start scenario").click()
+    wait_for(swarm, CommandCode.START)
+    # the table follows the telemetry: every vehicle shows OFFBOARD
+    poll_until(lambda: page.locator("td", has_text="OFFBOARD").count() >= 3, DEADLINE_S)
+    assert page.locator("td", has_text="OFFBOARD").count() >= 3
+    # let trails grow on the screen: the leader has flown part of its circle
+    assert poll_until(lambda: swarm.phase > 0.6, DEADLINE_S)
+    ARTIFACTS.mkdir(exist_ok=True)
+    page.screenshot(path=str(ARTIFACTS / "viewer.png"))
+    page.get_by_role("button", name="Land all").click()
+    wait_for(swarm, CommandCode.LAND)
+    assert swarm.mode is WireMode.LAND
+
+
+def test_offset_panel_sends_set_offset(viewer_url, browser, swarm):
+    page = open_page(browser, viewer_url)
+    page.get_by_label("Follower", exact=True).click()
+    page.get_by_role("option", name="3", exact=True).click()
+    set_number(page, "Offset east (m)", -2.5)
+    set_number(page, "Offset north (m)", 1.25)
+    set_number(page, "Offset up (m)", 0.5)
+    page.get_by_role("button", name="Apply offset").click()
+    cmd = wait_for(swarm, CommandCode.SET_OFFSET)
+    assert cmd.target_sysid == 3
+    assert cmd.offset_enu_m == pytest.approx((-2.5, 1.25, 0.5))
+    assert swarm.offsets[3] == pytest.approx((-2.5, 1.25, 0.5))
+
+
+def test_refused_request_shows_its_reason(viewer_url, browser, swarm):
+    page = open_page(browser, viewer_url)
+    set_number(page, "Offset east (m)", 50)
+    page.get_by_role("button", name="Apply offset").click()
+    wait_for(swarm, CommandCode.SET_OFFSET)
+    page.get_by_text("SET_OFFSET refused").first.wait_for()
+    page.get_by_text("out of range").first.wait_for()
+
+
+def test_tabs_share_state(viewer_url, browser, swarm):
+    first = open_page(browser, viewer_url)
+    first.get_by_role("button", name="Arm all").click()
+    wait_for(swarm, CommandCode.ARM_ALL)
+    first.get_by_text("ARM_ALL accepted").first.wait_for()
+    first.close()  # a closed tab loses nothing: a new one sees the same server-side state
+    second = open_page(browser, viewer_url)
+    second.get_by_text("ARM_ALL accepted").first.wait_for()
+    poll_until(lambda: second.locator("td", has_text="yes").count() >= 3, DEADLINE_S)
+    assert second.locator("td", has_text="yes").count() >= 3
