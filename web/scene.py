@@ -125,7 +125,7 @@ class SwarmScene:
         self._latest: dict[int, Telemetry] = {}
         sc = server.scene
         sc.set_up_direction("+z")
-        server.initial_camera.position = (-9.0, -11.0, 9.0)  # south-west of the origin, above
+        server.initial_camera.position = (-5.0, -6.5, 5.0)  # south-west of the origin, above
         server.initial_camera.look_at = (0.0, 0.0, 1.5)
         sc.add_grid("/ground", width=40.0, height=40.0, cell_size=1.0, section_size=5.0,
                     plane="xy", position=(0.0, 0.0, 0.0))
