@@ -144,6 +144,10 @@ class FormationService:
         self._out: RunLogWriter | None = None
         self._lat_file = None
         self._steps = 0
+        self._heard: dict[int, NeighbourData] = {}
+        # One process for the whole swarm writes run.csv; one agent of a spread swarm run-<sysid>.csv.
+        self._suffix = "" if set(self.hosted) == set(c.formation.agents) else \
+            "-" + "-".join(str(a) for a in self.hosted)
         self._setpoints: dict[int, tuple] = {}  # sysid -> (kind, args) last sent, for the keep-alive
         self._sp_lock = threading.Lock()
 
@@ -222,8 +226,8 @@ class FormationService:
             self._open_bus()
             self._connect()
             if c.log_dir is not None:
-                self._out = RunLogWriter(Path(c.log_dir) / "run.csv")
-                self._lat_file = open(Path(c.log_dir) / "latency.csv", "w", buffering=1)
+                self._out = RunLogWriter(Path(c.log_dir) / f"run{self._suffix}.csv")
+                self._lat_file = open(Path(c.log_dir) / f"latency{self._suffix}.csv", "w", buffering=1)
                 self._lat_file.write("t_s,sysid,latency_ms\n")
             threading.Thread(target=self._telemetry_loop, name="viewer-telemetry", daemon=True).start()
             if c.autostart:
@@ -332,7 +336,10 @@ class FormationService:
     def _step(self, t_k: float, t_ref: float) -> None:
         snaps = {s: link.wait_telemetry_after(t_k - 1e-6, 5.0 + 5.0 * self.T) for s, link in self.links.items()}
         views = {s: view_of(sn, self.config.model) for s, sn in snaps.items()}
-        heard: dict[int, NeighbourData] = {j: neighbour_data(m, self.info) for j, m in self.bus.latest_states().items()}
+        for j, m in self.bus.latest_states().items():  # kept here too: a vanished agent's data ages
+            if j not in self._heard or m.t_sim_s >= self._heard[j].t_s:
+                self._heard[j] = neighbour_data(m, self.info)
+        heard = dict(self._heard)
         if self._k_ref == 0:  # before anyone published: neighbours at rest (as offline)
             for s, v in views.items():
                 heard.setdefault(s, initial_neighbour_data(s, v, t_k, self.T, self.config.follower.horizon, self.info))
@@ -342,13 +349,16 @@ class FormationService:
         yaw_ref = float(self.config.reference.stacked(t_ref + lat, self.T, 1)[0, 5])
         ls = None
         if self.leader is not None:
-            dt = snaps[self.leader_id].t_sim_s - t_k + lat
+            late = snaps[self.leader_id].t_sim_s - t_k  # the sample's own delay past t_k
             rotors = snaps[self.leader_id].rotor_rad_s
             last_w = self._last.get(self.leader_id, {}).get(
                 "omega", np.array(rotors) if rotors is not None else np.zeros(4))
-            pv = predict_leader_view(lead_view, last_w, dt, self.config.params, self.config.model)
+            pv = predict_leader_view(lead_view, last_w, lat, self.config.params, self.config.model)
             try:
-                ls = self.leader.step(t_k, pv, time.perf_counter, t_ref_s=t_ref + dt)
+                ls = self.leader.step(t_k, pv, time.perf_counter, t_ref_s=t_ref + late + lat)
+                if ls.result.fallback is not None:
+                    log.warning("leader P1 fallback %s at t = %.2f s from x0 = %s", ls.result.fallback,
+                                t_ref, np.round(leader_state(pv), 4).tolist())
             except ValueError as e:  # e.g. a non-finite plan: the keep-alive holds the last setpoint
                 log.error("leader P1 at t = %.2f s failed: %s; re-initialising P1", t_ref, e)
                 self.leader.mpc.reset()
@@ -371,9 +381,8 @@ class FormationService:
             if i in self.held_followers or not self._fresh_enough(i, agent, heard, t_k):
                 continue
             v = views[i]
-            dt = snaps[i].t_sim_s - t_k + lat
             u_last = self._last.get(i, {}).get("u_tr", np.zeros(3))
-            fs = agent.step(t_k, predict_translational_view(v, u_last, dt), heard, yaw_ref, time.perf_counter,
+            fs = agent.step(t_k, predict_translational_view(v, u_last, lat), heard, yaw_ref, time.perf_counter,
                             now_s=t_k)
             self._send_attitude(i, fs.q_wxyz_enu_flu, fs.thrust_n)
             self._note_latency(t_k, i, snaps[i].t_sim_s)
@@ -512,7 +521,7 @@ class FormationService:
 
     def _write_metrics(self) -> None:
         c = self.config
-        rlog = read_run_log(Path(c.log_dir) / "run.csv")
+        rlog = read_run_log(Path(c.log_dir) / f"run{self._suffix}.csv")
         if self.leader_id not in rlog.vehicles:
             return
         lat = np.array(self.latency_s) * 1e3
@@ -522,7 +531,7 @@ class FormationService:
             extra={"live": True, "control_steps": self._steps, "latency_ms": summary_ms(lat),
                    "stale_events": len(self.stale_events), "held_followers": sorted(self.held_followers),
                    "latency_compensation": c.compensate_latency})
-        write_metrics(Path(c.log_dir) / "metrics.json", metrics)
+        write_metrics(Path(c.log_dir) / f"metrics{self._suffix}.json", metrics)
 
 
 def j_all_known(agent: FollowerAgent, heard: Mapping[int, NeighbourData]) -> bool:

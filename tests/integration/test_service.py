@@ -1,0 +1,198 @@
+"""The formation service live: real vehicle processes, MAVLink on loopback UDP, Zenoh on
+loopback TCP, free ports, every process stopped by PID (also on failure).
+
+- a short Example One run (``mavswarm demo --headless``) reaches formation and leaves
+  metrics.json, run.csv and readable .tlog files;
+- SIGINT of ``mavswarm demo --headless`` leaves no process behind and readable logs;
+- a spread swarm (``mavswarm formation --agent 1`` and ``--agent 2`` in two processes):
+  killing the leader's process makes the follower report its neighbour stale and HOLD.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import psutil
+import pytest
+
+from gcs.runlog import read_run_log
+from sitl.launcher import Swarm, SwarmConfig
+from sitl.scenarios import builtin_scenario
+from tests.procs import REPO
+
+os.environ["MAVLINK20"] = "1"
+from pymavlink import mavutil  # noqa: E402
+
+pytestmark = pytest.mark.timeout(240)
+
+
+def free_base_port(n: int) -> int:
+    """A base such that UDP base+1..base+n are free now."""
+    for _ in range(50):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", 0))
+            base = s.getsockname()[1] - 1
+        if base + n > 65000:
+            continue
+        socks = []
+        try:
+            for k in range(2, n + 1):
+                t = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(t)
+                t.bind(("127.0.0.1", base + k))
+            return base
+        except OSError:
+            continue
+        finally:
+            for t in socks:
+                t.close()
+    raise RuntimeError("no free block of UDP ports")
+
+
+def free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Proc:
+    """A ``python -m mavswarm ...`` child, output to a file, stopped by PID on exit."""
+
+    def __init__(self, args: list[str], log: Path) -> None:
+        self.log = log
+        self._out = open(log, "wb")
+        self.p = subprocess.Popen([sys.executable, "-m", "mavswarm", *args], cwd=REPO, stdout=self._out,
+                                  stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+
+    def text(self) -> str:
+        return self.log.read_text(errors="replace")
+
+    def stop(self, sig: int = signal.SIGTERM, grace_s: float = 30.0) -> int:
+        if self.p.poll() is None:
+            self.p.send_signal(sig)
+            try:
+                self.p.wait(grace_s)
+            except subprocess.TimeoutExpired:
+                self.p.kill()
+                self.p.wait(10)
+        self._out.close()
+        return self.p.returncode
+
+
+def kill_tree(procs: list[psutil.Process]) -> None:
+    for q in procs:
+        try:
+            q.kill()
+        except psutil.Error:
+            pass
+
+
+def poll(pred, timeout_s: float, proc: Proc | None = None) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        if proc is not None and proc.p.poll() is not None:
+            return bool(pred())
+        time.sleep(0.2)
+    return False
+
+
+def rows(path: Path) -> int:
+    try:
+        return max(0, sum(1 for _ in open(path)) - 1)
+    except FileNotFoundError:
+        return 0
+
+
+def tlog_types(path: Path) -> dict[str, int]:
+    conn = mavutil.mavlink_connection(str(path), dialect="common")
+    seen: dict[str, int] = {}
+    while (m := conn.recv_match()) is not None:
+        seen[m.get_type()] = seen.get(m.get_type(), 0) + 1
+    conn.close()
+    return seen
+
+
+def test_demo_headless_reaches_formation_and_writes_logs(tmp_path):
+    out = tmp_path / "run"
+    demo = Proc(["demo", "--headless", "--scenario", "line", "--duration", "10", "--speedup", "2",
+                 f"--base-port={free_base_port(3)}", f"--log-dir={out}", "--log-level=WARNING"],
+                tmp_path / "demo.log")
+    try:
+        demo.p.wait(200)
+    finally:
+        rc = demo.stop()
+    assert rc == 0, demo.text()
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["scenario"] == "line" and m["info"] == "full" and m["live"] is True
+    assert m["leader"]["tracking_error_final_m"] < 0.3, m["leader"]
+    for f in m["followers"]:  # offline after 10 s: 0.014 and 0.047 m
+        assert f["formation_error_final_m"] < 0.5, f
+    assert m["latency_ms"]["median"] is not None
+    log = read_run_log(out / "run.csv")
+    assert sorted(log.vehicles) == [1, 2, 3] and len(log.vehicles[1]["t_s"]) >= 30
+    for s in (1, 2, 3):
+        seen = tlog_types(out / f"vehicle-{s}.tlog")
+        assert seen.get("HEARTBEAT", 0) > 5 and seen.get("LOCAL_POSITION_NED", 0) > 100, seen
+        sent = "SET_ACTUATOR_CONTROL_TARGET" if s == 1 else "SET_ATTITUDE_TARGET"
+        assert seen.get(sent, 0) >= 30, seen
+
+
+def test_sigint_of_demo_leaves_no_process_and_readable_logs(tmp_path):
+    out = tmp_path / "run"
+    demo = Proc(["demo", "--headless", "--duration", "120", "--speedup", "2",
+                 f"--base-port={free_base_port(3)}", f"--log-dir={out}", "--log-level=WARNING"],
+                tmp_path / "demo.log")
+    children: list[psutil.Process] = []
+    try:
+        assert poll(lambda: rows(out / "run.csv") >= 15, 150, demo), demo.text()
+        children = psutil.Process(demo.p.pid).children(recursive=True)
+        assert len(children) >= 3  # the vehicles
+        demo.p.send_signal(signal.SIGINT)
+        rc = demo.p.wait(90)
+        assert rc == 0, demo.text()
+        gone, alive = psutil.wait_procs(children, timeout=10)
+        assert not alive, f"left behind: {alive}"
+    finally:
+        demo.stop()
+        kill_tree(children)
+    log = read_run_log(out / "run.csv")
+    assert len(log.vehicles[1]["t_s"]) >= 5
+    assert json.loads((out / "metrics.json").read_text())["control_steps"] >= 5
+    assert tlog_types(out / "vehicle-2.tlog").get("SET_ATTITUDE_TARGET", 0) >= 5
+
+
+def test_spread_swarm_follower_holds_when_its_leader_goes_stale(tmp_path):
+    sc = builtin_scenario("line")
+    base = free_base_port(2)
+    z_leader, z_follower = free_tcp_port(), free_tcp_port()
+    starts = tuple(s for s in sc.starts if s.sysid in (1, 2))
+    common = ["--scenario=line", "--duration=120", "--speedup=2", f"--base-port={base}", "--log-level=INFO"]
+    with Swarm(SwarmConfig(starts=starts, base_port=base, speedup=2.0, log_dir=tmp_path / "vehicles")) as swarm:
+        swarm.wait_ready(60)
+        leader = Proc(["formation", "--agent=1", f"--zenoh-listen=tcp/127.0.0.1:{z_leader}", *common],
+                      tmp_path / "leader.log")
+        follower = Proc(["formation", "--agent=2", f"--zenoh-listen=tcp/127.0.0.1:{z_follower}",
+                         f"--zenoh-connect=tcp/127.0.0.1:{z_leader}", f"--log-dir={tmp_path / 'f'}", *common],
+                        tmp_path / "follower.log")
+        try:
+            assert poll(lambda: rows(tmp_path / "f" / "run-2.csv") >= 10, 150, follower), \
+                follower.text() + leader.text()
+            leader.stop(signal.SIGKILL)  # the leader's agent dies: its data ages on the bus
+            assert poll(lambda: "HOLD" in follower.text() and "stale" in follower.text(), 60, follower), \
+                follower.text()
+            text = follower.text()
+            assert "neighbour 1 stale" in text and "Mode HOLD" in text, text
+        finally:
+            leader.stop(signal.SIGKILL)
+            assert follower.stop() == 0, follower.text()
+    log = read_run_log(tmp_path / "f" / "run-2.csv")
+    assert list(log.vehicles) == [2]

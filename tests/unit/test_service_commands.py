@@ -1,0 +1,101 @@
+"""The formation service's command rules (gcs.service_commands.decide): accept and refuse."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gcs.control.follower_mpc import InfoPattern
+from gcs.control.formation import paper_formation, v_formation
+from gcs.links.codec import InfoPattern as WireInfo
+from gcs.links.command_codec import Command, ReplyStatus
+from gcs.service_commands import ActionKind, CommandContext, Phase, decide
+
+
+def ctx(formation=None, leader_z=2.0, on_ground=True):
+    return CommandContext(formation or paper_formation(), InfoPattern.FULL, leader_z, on_ground)
+
+
+@pytest.mark.parametrize("phase, cmd, next_phase, action", [
+    (Phase.IDLE, Command.arm_all(), Phase.ARMED, ActionKind.ARM),
+    (Phase.ARMED, Command.takeoff(2.0), Phase.ARMED, ActionKind.TAKEOFF),
+    (Phase.IDLE, Command.start(), Phase.RUNNING, ActionKind.START),
+    (Phase.ARMED, Command.start(), Phase.RUNNING, ActionKind.START),
+    (Phase.RUNNING, Command.hold(), Phase.HELD, ActionKind.HOLD),
+    (Phase.HELD, Command.resume(), Phase.RUNNING, ActionKind.RESUME),
+    (Phase.RUNNING, Command.land(), Phase.LANDING, ActionKind.LAND),
+    (Phase.FINISHED, Command.land(), Phase.LANDING, ActionKind.LAND),
+    (Phase.LANDING, Command.disarm(), Phase.IDLE, ActionKind.DISARM),
+    (Phase.HELD, Command.set_info_pattern(WireInfo.LIMITED), Phase.HELD, ActionKind.SET_INFO),
+])
+def test_accepted_in_the_right_phase(phase, cmd, next_phase, action):
+    d = decide(phase, cmd, ctx())
+    assert d.status is ReplyStatus.ACCEPTED, d.message
+    assert d.phase is next_phase and d.action.kind is action
+
+
+@pytest.mark.parametrize("phase, cmd", [
+    (Phase.IDLE, Command.takeoff(2.0)),  # not armed
+    (Phase.RUNNING, Command.start()),
+    (Phase.IDLE, Command.hold()),
+    (Phase.RUNNING, Command.resume()),
+    (Phase.IDLE, Command.land()),
+    (Phase.RUNNING, Command.arm_all()),
+    (Phase.RUNNING, Command.set_info_pattern(WireInfo.LIMITED)),  # hold first
+])
+def test_refused_in_the_wrong_phase(phase, cmd):
+    d = decide(phase, cmd, ctx())
+    assert d.status is ReplyStatus.REFUSED and d.action is None
+    assert d.phase is phase and cmd.code.name in d.message and phase.name in d.message
+
+
+def test_disarm_in_the_air_is_refused():
+    d = decide(Phase.FINISHED, Command.disarm(), ctx(on_ground=False))
+    assert not d.accepted and "in the air" in d.message
+
+
+def test_set_speedup_and_scenario_are_refused_with_a_reason():
+    for cmd in (Command.set_speedup(2.0), Command.set_scenario("spiral")):
+        d = decide(Phase.IDLE, cmd, ctx())
+        assert not d.accepted and "not supported live" in d.message
+
+
+def test_set_info_pattern_maps_the_wire_enum():
+    d = decide(Phase.IDLE, Command.set_info_pattern(WireInfo.LIMITED), ctx())
+    assert d.action.info is InfoPattern.LIMITED
+
+
+def test_set_offset_accepted_builds_the_new_formation():
+    d = decide(Phase.RUNNING, Command.set_offset(2, (3.0, 0.0, 1.0)), ctx())
+    assert d.accepted, d.message
+    f = d.action.formation
+    np.testing.assert_allclose(f.slot(2), [3.0, 0.0, 1.0])
+    np.testing.assert_allclose(f.slot(3), paper_formation().slot(3))
+
+
+def test_set_offset_below_ground_is_refused():
+    d = decide(Phase.RUNNING, Command.set_offset(2, (2.0, 0.0, -3.0)), ctx(leader_z=2.0))
+    assert not d.accepted and "below the ground" in d.message
+
+
+def test_set_offset_too_close_to_another_slot_is_refused():
+    slot3 = paper_formation().slot(3)
+    d = decide(Phase.RUNNING, Command.set_offset(2, tuple(slot3 + [0.3, 0, 0])), ctx())
+    assert not d.accepted and "within 0.5 m" in d.message and "agent 3" in d.message
+    d = decide(Phase.RUNNING, Command.set_offset(2, (0.2, 0.0, 0.1)), ctx())  # onto the leader
+    assert not d.accepted and "agent 1" in d.message
+
+
+def test_set_offset_of_a_non_follower_is_refused():
+    d = decide(Phase.RUNNING, Command.set_offset(7, (2.0, 0.0, 2.0)), ctx())
+    assert not d.accepted and "not a follower" in d.message
+
+
+def test_set_offset_that_conflicts_with_dependants_is_refused():
+    f = v_formation(3)  # follower-follower edges: moving one breaks the others' offsets
+    j = f.followers[0]
+    dependants = f.dependants(j)
+    if not dependants:
+        pytest.skip("this V has no follower depending on another")
+    d = decide(Phase.RUNNING, Command.set_offset(j, tuple(f.slot(j) + [0.0, 0.0, 1.5])), ctx(f))
+    assert not d.accepted and "conflicting offsets" in d.message
