@@ -1,0 +1,84 @@
+"""The viewer against the real thing: ``mavswarm demo --headless`` (vehicle processes and the
+formation service) and a ``mavswarm view`` process that joins its Zenoh bus, in Chromium.
+"""
+
+from __future__ import annotations
+
+import re
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+
+import pytest
+
+from sitl.launcher import free_base_port
+from tests.browser.test_viewer import (CHROMIUM, DEADLINE_S, REPO, browser, free_tcp_port,  # noqa: F401
+                                       pytestmark)
+
+N_VEHICLES = 3  # the line scenario (Example One)
+
+
+def _stop(proc: subprocess.Popen, sig=signal.SIGTERM, grace_s: float = 30.0) -> None:
+    if proc.poll() is None:
+        proc.send_signal(sig)
+        try:
+            proc.wait(timeout=grace_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def _read_until(proc: subprocess.Popen, pattern: str, timeout_s: float) -> re.Match | None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            return None
+        if m := re.search(pattern, line):
+            return m
+    return None
+
+
+@pytest.fixture
+def demo():
+    err = tempfile.TemporaryFile(mode="w+")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mavswarm", "demo", "--headless", "--scenario", "line",
+         "--duration", "300", "--swarm", "webdemo", "--base-port", str(free_base_port(N_VEHICLES))],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=err, text=True)
+    try:
+        m = _read_until(proc, r"zenoh (tcp/127\.0\.0\.1:\d+)", 120.0)
+        if m is None:
+            err.seek(0)
+            pytest.fail(f"demo printed no zenoh endpoint; stderr:\n{err.read()[-3000:]}")
+        yield m.group(1)
+    finally:
+        _stop(proc)
+        err.close()
+
+
+@pytest.fixture
+def demo_viewer_url(demo):
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mavswarm", "view", "--zenoh-connect", demo, "--swarm", "webdemo",
+         "--port", str(free_tcp_port())],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        m = _read_until(proc, r"open (http://\S+)", DEADLINE_S)
+        assert m is not None, "mavswarm view printed no URL"
+        yield m.group(1)
+    finally:
+        _stop(proc, grace_s=10.0)
+
+
+def test_viewer_shows_the_demo_and_its_refusals(demo_viewer_url, browser):  # noqa: F811
+    page = browser.new_page(viewport={"width": 1400, "height": 900})
+    page.set_default_timeout(120_000)  # vehicles start, connect and warm up first
+    page.goto(demo_viewer_url)
+    page.get_by_text(f"{N_VEHICLES} (1 leader, {N_VEHICLES - 1} followers)").wait_for()
+    page.get_by_text("Service: alive").wait_for()
+    page.get_by_role("button", name="Set scenario").click()
+    page.get_by_text("SET_SCENARIO refused").first.wait_for()
+    page.get_by_text("not supported live").first.wait_for()
