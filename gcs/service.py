@@ -135,6 +135,7 @@ class FormationService:
         self.stale_events: list[tuple[float, int, int]] = []  # (t_sim, follower, neighbour)
         self.held_followers: set[int] = set()
         self.keepalives = 0
+        self.reengaged = 0
         self._stale: dict[int, set[int]] = {}
         self._last: dict[int, dict] = {}  # per agent: solve_s, error_m, target for viewers
         self._build_agents()
@@ -393,6 +394,7 @@ class FormationService:
             pub = NeighbourData.publish(i, translational_state(v), fs.result.plan, t_k, self.info)
             published[i] = (pub, ("follower", target, fs.euler_ref_rad, err, att, fs.solve_s,
                                   fs.result.status.name, fs.result.fallback))
+        self._reengage(snaps, published)
         for s, (pub, row) in published.items():  # publish after every solve: k-1 data for all
             nbytes = self._ports[s].publish_state(_WIRE[self.info], pub.t_s, pub.x_tr, pub.u_plan)
             if self._out is not None:
@@ -403,6 +405,20 @@ class FormationService:
         if self._out is not None:
             self._out.flush_step()
         self._steps += 1
+
+    def _reengage(self, snaps, published) -> None:
+        """A vehicle that its onboard failsafe put in HOLD (setpoints late, e.g. a stall of
+        this machine) while the run goes on is switched back to OFFBOARD: this step's setpoint
+        was just sent, so the switch is accepted."""
+        for s in published:
+            sn = snaps[s]
+            if sn.armed and sn.mode is FlightMode.HOLD and s not in self.held_followers:
+                log.warning("vehicle %d left OFFBOARD (onboard failsafe): re-entering OFFBOARD", s)
+                try:
+                    self.links[s].set_mode(FlightMode.OFFBOARD)
+                    self.reengaged += 1
+                except Exception as e:
+                    log.error("vehicle %d: OFFBOARD re-entry failed: %s", s, e)
 
     def _send_rotors(self, s: int, omega: np.ndarray) -> None:
         p = self.config.params
@@ -438,10 +454,12 @@ class FormationService:
                 self.keepalives += 1
 
     def _note_latency(self, t_k: float, sysid: int, t_sample_s: float) -> None:
-        now = self.links[sysid].sim_time_now_estimate()
+        link = self.links[sysid]
+        now = link.sim_time_now_estimate()
         if now is None:
             return
-        lat = max(0.0, now - t_sample_s)
+        rtt = link.rtt_s or 0.0  # + the one-way trip to the vehicle, in its sim seconds
+        lat = max(0.0, now - t_sample_s + 0.5 * rtt * link.sim_rate)
         self.latency_s.append(lat)
         if self._lat_file is not None:
             self._lat_file.write(f"{t_k!r},{sysid},{1e3 * lat!r}\n")
@@ -529,7 +547,8 @@ class FormationService:
             rlog, scenario=c.scenario_name, info=self.info.value, duration_s=c.duration_s,
             omega_limits_rad_s=(c.params.omega_min_rad_s, c.params.omega_max_rad_s),
             extra={"live": True, "control_steps": self._steps, "latency_ms": summary_ms(lat),
-                   "stale_events": len(self.stale_events), "held_followers": sorted(self.held_followers),
+                   "stale_events": len(self.stale_events), "offboard_reentries": self.reengaged,
+                   "setpoint_keepalives": self.keepalives, "held_followers": sorted(self.held_followers),
                    "latency_compensation": c.compensate_latency})
         write_metrics(Path(c.log_dir) / f"metrics{self._suffix}.json", metrics)
 

@@ -196,3 +196,46 @@ def test_spread_swarm_follower_holds_when_its_leader_goes_stale(tmp_path):
             assert follower.stop() == 0, follower.text()
     log = read_run_log(tmp_path / "f" / "run-2.csv")
     assert list(log.vehicles) == [2]
+
+
+def test_viewer_commands_over_zenoh_drive_the_service(tmp_path):
+    from gcs.links.bus_config import BusConfig
+    from gcs.links.codec import WireMode
+    from gcs.links.command_codec import Command
+    from gcs.links.keys import Role
+    from gcs.links.zenoh_bus import ZenohBus, poll_until
+
+    sc = builtin_scenario("line")
+    base, zport = free_base_port(3), free_tcp_port()
+    with Swarm(SwarmConfig(starts=sc.starts, base_port=base, speedup=2.0, log_dir=tmp_path / "v")) as swarm:
+        swarm.wait_ready(60)
+        svc = Proc(["formation", "--wait-start", f"--zenoh-listen=tcp/127.0.0.1:{zport}", "--speedup=2",
+                    f"--base-port={base}", "--log-level=INFO"], tmp_path / "service.log")
+        try:
+            with ZenohBus(BusConfig.loopback("default", None, [zport]), node_id=9) as bus:
+                bus.watch_alive()
+                bus.subscribe_telemetry()
+                assert poll_until(lambda: (Role.SERVICE, 0) in bus.alive(), 90), svc.text()
+
+                def mode(s):
+                    t = bus.latest_telemetry().get(s)
+                    return None if t is None else t.mode
+
+                assert not bus.send_command(Command.hold(), 5).accepted  # not running yet
+                r = bus.send_command(Command.set_speedup(3.0), 5)
+                assert not r.accepted and "not supported live" in r.message
+                r = bus.send_command(Command.set_offset(2, (2.0, 0.0, -5.0)), 5)
+                assert not r.accepted and "below the ground" in r.message
+                assert bus.send_command(Command.start(), 5).accepted
+                r = bus.send_command(Command.start(), 5)
+                assert not r.accepted and "RUNNING" in r.message
+                assert poll_until(lambda: mode(2) is WireMode.OFFBOARD and mode(1) is WireMode.OFFBOARD, 60), \
+                    svc.text()
+                assert bus.send_command(Command.hold(), 5).accepted
+                assert poll_until(lambda: mode(3) in (WireMode.HOLD, WireMode.ON_GROUND), 60), svc.text()
+                assert bus.send_command(Command.resume(), 5).accepted
+                assert poll_until(lambda: mode(3) is WireMode.OFFBOARD, 60), svc.text()
+                assert bus.send_command(Command.land(), 5).accepted
+                assert poll_until(lambda: mode(1) is WireMode.LAND, 60), svc.text()
+        finally:
+            assert svc.stop() == 0, svc.text()
