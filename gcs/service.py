@@ -62,6 +62,7 @@ from gcs.links.tlog import RecordingLink, TlogWriter
 from gcs.links.zenoh_bus import ZenohBus
 from gcs.metrics import compute_metrics, summary_ms, write_metrics
 from gcs.runlog import RunLogWriter, make_row, read_run_log
+from gcs.service_setpoints import SetpointStream
 from gcs.service_commands import Action, ActionKind, CommandContext, Phase, decide
 from gcs.service_support import (neighbour_data, predict_leader_view, predict_translational_view, view_of,
                                  viewer_telemetry)
@@ -134,7 +135,6 @@ class FormationService:
         self.latency_s: list[float] = []
         self.stale_events: list[tuple[float, int, int]] = []  # (t_sim, follower, neighbour)
         self.held_followers: set[int] = set()
-        self.keepalives = 0
         self.reengaged = 0
         self._stale: dict[int, set[int]] = {}
         self._last: dict[int, dict] = {}  # per agent: solve_s, error_m, target for viewers
@@ -146,11 +146,11 @@ class FormationService:
         self._lat_file = None
         self._steps = 0
         self._heard: dict[int, NeighbourData] = {}
+        self._pre_step = False
         # One process for the whole swarm writes run.csv; one agent of a spread swarm run-<sysid>.csv.
         self._suffix = "" if set(self.hosted) == set(c.formation.agents) else \
             "-" + "-".join(str(a) for a in self.hosted)
-        self._setpoints: dict[int, tuple] = {}  # sysid -> (kind, args) last sent, for the keep-alive
-        self._sp_lock = threading.Lock()
+        self.setpoints = SetpointStream(c.params, c.speedup_hint)
 
     # ------------------------------------------------------------ set-up
     def _build_agents(self) -> None:
@@ -311,22 +311,30 @@ class FormationService:
             log.error("action %s failed: %s", k.name, e)
 
     def _enter_offboard(self, arm: bool) -> None:
-        """Arm, stream a first setpoint, then switch to OFFBOARD (as PX4 requires)."""
-        p = self.config.params
-        for s, link in self.links.items():
+        """Arm, stream the first step's setpoints, then switch to OFFBOARD (as PX4 requires).
+
+        The first step is solved BEFORE the switch, on the state there (armed in HOLD the
+        vehicle remembers the setpoint without applying it), so u_0 acts from the switch on,
+        as in the offline runner where it acts from t = 0. Solving it after the switch would
+        leave the vehicle on the previous (idle) command for a solve + link time: 40 ms of a
+        0.3 s torque pulse is a quarter less pitch, enough to change Example One's take-off.
+        """
+        for link in self.links.values():
             if arm:
                 link.arm()
-            snap = link.telemetry()
-            air = snap is not None and snap.landed_state is not LandedState.ON_GROUND
-            if s == self.leader_id:
-                self._send_rotors(s, np.full(4, p.hover_omega_rad_s if air else p.omega_min_rad_s))
-            else:
-                self._send_attitude(s, np.array([1.0, 0.0, 0.0, 0.0]), p.mass_kg * p.g_m_s2 if air else 0.0)
-            link.set_mode(FlightMode.OFFBOARD)
         self.held_followers.clear()
-        t_now = max(l.telemetry().t_sim_s for l in self.links.values())
-        self._t_next = t_now
-        log.info("OFFBOARD: scenario step %d at t_sim = %.3f s", self._k_ref, t_now)
+        t_k = max(l.telemetry().t_sim_s for l in self.links.values())
+        self._pre_step = True
+        try:
+            self._step(t_k, self._k_ref * self.T)
+        finally:
+            self._pre_step = False
+        for s in sorted(self.links, key=lambda s: s != self.leader_id):  # the leader first
+            self.links[s].set_mode(FlightMode.OFFBOARD)
+        t_sw = self.links[min(self.links, key=lambda s: s != self.leader_id)].telemetry().t_sim_s
+        self._k_ref += 1
+        self._t_next = max(t_sw, t_k) + self.T
+        log.info("OFFBOARD at t_sim = %.3f s (step %d solved at %.3f s)", t_sw, self._k_ref - 1, t_k)
 
     # ------------------------------------------------------------ one control step
     def _latency_hat(self) -> float:
@@ -367,7 +375,7 @@ class FormationService:
         if self.leader is not None and ls is not None:
             ls_pub = NeighbourData.publish(self.leader_id, translational_state(lead_view), ls.published.u_plan,
                                            t_k, self.info)
-            self._send_rotors(self.leader_id, ls.omega_rad_s)
+            self.setpoints.rotors(self.links[self.leader_id], ls.omega_rad_s)
             self._note_latency(t_k, self.leader_id, snaps[self.leader_id].t_sim_s)
             yaw_ref = float(ls.euler_ref_rad[2])
             err = float(np.linalg.norm(lead_view.p_enu_m - ls.p_ref_enu_m))
@@ -385,7 +393,7 @@ class FormationService:
             u_last = self._last.get(i, {}).get("u_tr", np.zeros(3))
             fs = agent.step(t_k, predict_translational_view(v, u_last, lat), heard, yaw_ref, time.perf_counter,
                             now_s=t_k)
-            self._send_attitude(i, fs.q_wxyz_enu_flu, fs.thrust_n)
+            self.setpoints.attitude(self.links[i], fs.q_wxyz_enu_flu, fs.thrust_n)
             self._note_latency(t_k, i, snaps[i].t_sim_s)
             target = p_lead + self.formation.slot(i)
             err = float(np.linalg.norm(v.p_enu_m - target))
@@ -394,7 +402,8 @@ class FormationService:
             pub = NeighbourData.publish(i, translational_state(v), fs.result.plan, t_k, self.info)
             published[i] = (pub, ("follower", target, fs.euler_ref_rad, err, att, fs.solve_s,
                                   fs.result.status.name, fs.result.fallback))
-        self._reengage(snaps, published)
+        if not self._pre_step:
+            self._reengage(snaps, published)
         for s, (pub, row) in published.items():  # publish after every solve: k-1 data for all
             nbytes = self._ports[s].publish_state(_WIRE[self.info], pub.t_s, pub.x_tr, pub.u_plan)
             if self._out is not None:
@@ -420,40 +429,13 @@ class FormationService:
                 except Exception as e:
                     log.error("vehicle %d: OFFBOARD re-entry failed: %s", s, e)
 
-    def _send_rotors(self, s: int, omega: np.ndarray) -> None:
-        p = self.config.params
-        w = np.clip(omega, p.omega_min_rad_s, p.omega_max_rad_s)
-        with self._sp_lock:
-            self.links[s].send_rotor_speeds(w)
-            self._setpoints[s] = ("rotor", w, time.monotonic())
-
-    def _send_attitude(self, s: int, q: np.ndarray, thrust_n: float) -> None:
-        f = min(max(0.0, thrust_n), self.config.params.thrust_max_n)
-        with self._sp_lock:
-            self.links[s].send_attitude(q, f)
-            self._setpoints[s] = ("att", (q, f), time.monotonic())
-
     def _keep_alive(self) -> None:
-        """Re-send a vehicle's last setpoint when none went out for a quarter of the onboard
-        offboard timeout (0.5 s sim): a slow solve on a loaded machine then delays a
-        setpoint instead of dropping the vehicle into its HOLD failsafe (PX4 practice:
-        offboard setpoints stream continuously)."""
-        if self.phase is not Phase.RUNNING:
-            return
-        now = time.monotonic()
-        max_age_wall = 0.125 / max(0.1, self.config.speedup_hint)
-        with self._sp_lock:
-            for s, (kind, arg, t) in list(self._setpoints.items()):
-                if now - t < max_age_wall or s in self.held_followers:
-                    continue
-                if kind == "rotor":
-                    self.links[s].send_rotor_speeds(arg)
-                else:
-                    self.links[s].send_attitude(*arg)
-                self._setpoints[s] = (kind, arg, now)
-                self.keepalives += 1
+        if self.phase is Phase.RUNNING:
+            self.setpoints.keep_alive(self.links, skip=self.held_followers)
 
     def _note_latency(self, t_k: float, sysid: int, t_sample_s: float) -> None:
+        if self._pre_step:  # applied at the OFFBOARD switch, not when sent
+            return
         link = self.links[sysid]
         now = link.sim_time_now_estimate()
         if now is None:
@@ -548,7 +530,7 @@ class FormationService:
             omega_limits_rad_s=(c.params.omega_min_rad_s, c.params.omega_max_rad_s),
             extra={"live": True, "control_steps": self._steps, "latency_ms": summary_ms(lat),
                    "stale_events": len(self.stale_events), "offboard_reentries": self.reengaged,
-                   "setpoint_keepalives": self.keepalives, "held_followers": sorted(self.held_followers),
+                   "setpoint_keepalives": self.setpoints.resent, "held_followers": sorted(self.held_followers),
                    "latency_compensation": c.compensate_latency})
         write_metrics(Path(c.log_dir) / f"metrics{self._suffix}.json", metrics)
 
