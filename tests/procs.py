@@ -6,6 +6,8 @@
   still stops it. stdout/stderr go to files (shown by :meth:`VehicleProc.logs`).
 - :func:`connect`: a pymavlink client (``udpout``) that the vehicle learns as a peer from
   its first datagram, with a GCS identity (sysid 255).
+- :func:`drain`: drop what a client left unread (a full socket buffer drops new datagrams,
+  such as the COMMAND_ACK a test is about to wait for).
 - :func:`wait_msg`: poll for a message with a deadline (never a sleep as readiness), sending
   GCS heartbeats meanwhile (every 0.2 s wall) so the vehicle's GCS-lost failsafe, which
   counts simulated seconds, stays quiet at any test speed-up.
@@ -32,7 +34,7 @@ os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mav  # noqa: E402
 
-__all__ = ["REPO", "free_udp_port", "VehicleProc", "connect", "wait_msg", "send_heartbeat", "mav"]
+__all__ = ["REPO", "free_udp_port", "VehicleProc", "connect", "drain", "wait_msg", "send_heartbeat", "mav"]
 
 REPO = Path(__file__).resolve().parents[1]
 READY_TIMEOUT_S = 60.0  # generous: the machine is shared
@@ -56,6 +58,17 @@ def connect(port: int, host: str = "127.0.0.1"):
                                       source_component=GCS_COMPID, dialect="common")
     send_heartbeat(conn)
     return conn
+
+
+def drain(conn) -> int:
+    """Discard every datagram waiting on the client's socket; returns how many."""
+    n = 0
+    while True:
+        try:
+            conn.port.recv(65535)
+        except OSError:  # BlockingIOError: nothing left
+            return n
+        n += 1
 
 
 def wait_msg(conn, types: str | Sequence[str], timeout_s: float = 20.0,

@@ -8,15 +8,17 @@ Nothing here asserts wall-clock timing: message rates are checked on the simulat
 from __future__ import annotations
 
 import math
+import signal
 import socket
 import struct
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
 
-from tests.procs import REPO, VehicleProc, connect, mav, wait_msg
+from tests.procs import REPO, VehicleProc, connect, drain, mav, wait_msg
 from vehicles import frames
 from vehicles.params import PAPER_QUAD
 
@@ -52,7 +54,7 @@ def sys_status(conn):
 
 
 @pytest.fixture(scope="module")
-def ground():
+def ground_vehicle():
     """One disarmed vehicle at ENU (3, 1, 0), shared by the tests that do not fly."""
     with VehicleProc(SYSID, speedup=4, extra=["--x", "3", "--y", "1"]) as v:
         conn = connect(v.port)
@@ -61,6 +63,15 @@ def ground():
         conn.close()
         assert v.stop() == 0, v.logs()
         assert f"READY sysid={SYSID} port={v.port}" in v.stdout_path.read_text()
+
+
+@pytest.fixture
+def ground(ground_vehicle):
+    """The shared vehicle and its client, with the backlog of earlier tests dropped."""
+    v, conn = ground_vehicle
+    drain(conn)
+    v.wait_ready(conn)
+    return v, conn
 
 
 def test_heartbeat_and_every_stream(ground):
@@ -340,3 +351,44 @@ def test_gcs_lost_failsafe_lands():
         wait_msg(conn, "HEARTBEAT", 30, lambda m: m.custom_mode == LAND_MODE, keepalive=False)
         wait_msg(conn, "LOCAL_POSITION_NED", 60, lambda m: m.z > -0.05, keepalive=False)
         conn.close()
+
+
+def test_command_int_legacy_set_mode_and_denied_commands(ground):
+    _, conn = ground
+    conn.mav.command_int_send(SYSID, 1, mav.MAV_FRAME_GLOBAL, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0,
+                              1, 0, 0, 0, 0, 0, 0)
+    assert wait_msg(conn, "COMMAND_ACK", cond=lambda m: m.command == mav.MAV_CMD_COMPONENT_ARM_DISARM).result == 0
+    wait_msg(conn, "HEARTBEAT", cond=lambda m: m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+    # OFFBOARD without a setpoint stream is refused (PX4 does the same), with a reason
+    ack = command(conn, mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0)
+    assert ack.result == mav.MAV_RESULT_DENIED
+    wait_msg(conn, "STATUSTEXT", cond=lambda m: "OFFBOARD denied" in m.text)
+    assert command(conn, mav.MAV_CMD_DO_SET_MODE, 1, 3, 0).result == mav.MAV_RESULT_DENIED  # POSCTL: no such mode
+    assert command(conn, mav.MAV_CMD_COMPONENT_ARM_DISARM, 7).result == mav.MAV_RESULT_DENIED
+    conn.mav.set_mode_send(SYSID, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, LAND_MODE)  # legacy SET_MODE
+    wait_msg(conn, "HEARTBEAT", cond=lambda m: m.custom_mode == LAND_MODE
+             or not m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+    assert command(conn, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196).result == 0  # forced disarm
+    wait_msg(conn, "HEARTBEAT", cond=lambda m: not m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+
+
+def test_shared_epoch_stamps_and_sigint_exit():
+    epoch = time.time() - 100.0
+    with VehicleProc(11, speedup=1, extra=["--epoch", repr(epoch)]) as v:
+        conn = connect(v.port)
+        v.wait_ready(conn)
+        assert wait_msg(conn, "ATTITUDE").time_boot_ms >= 100_000  # simulated time counts from the epoch
+        st = wait_msg(conn, "SYSTEM_TIME")
+        assert st.time_unix_usec == pytest.approx((epoch + st.time_boot_ms / 1000.0) * 1e6, abs=2e3)
+        conn.close()
+        v.proc.send_signal(signal.SIGINT)
+        assert v.proc.wait(20) == 0
+
+
+def test_port_in_use_is_a_one_line_error():
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as busy:
+        busy.bind(("127.0.0.1", 0))
+        port = busy.getsockname()[1]
+        r = subprocess.run([sys.executable, "-m", "mavswarm", "vehicle", "--sysid", "1", "--port", str(port)],
+                           cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0 and r.stdout == "" and len(r.stderr.strip().splitlines()) == 1, r.stderr
