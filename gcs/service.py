@@ -56,7 +56,7 @@ from gcs.links import codec
 from gcs.links.bus_config import BusConfig
 from gcs.links.command_codec import Command, ReplyStatus
 from gcs.links.keys import Role
-from gcs.links.mavlink_link import LinkConfig, MavlinkLink
+from gcs.links.mavlink_link import LinkConfig, LinkError, MavlinkLink
 from gcs.links.mavlink_telemetry import FlightMode, LandedState
 from gcs.links.tlog import RecordingLink, TlogWriter
 from gcs.links.zenoh_bus import ZenohBus
@@ -147,6 +147,7 @@ class FormationService:
         self._steps = 0
         self._heard: dict[int, NeighbourData] = {}
         self._pre_step = False
+        self.exit_code = 0
         # One process for the whole swarm writes run.csv; one agent of a spread swarm run-<sysid>.csv.
         self._suffix = "" if set(self.hosted) == set(c.formation.agents) else \
             "-" + "-".join(str(a) for a in self.hosted)
@@ -234,7 +235,7 @@ class FormationService:
             if c.autostart:
                 self._autostart()
             self._loop()
-            return 0
+            return self.exit_code
         finally:
             self._shutdown()
 
@@ -259,7 +260,13 @@ class FormationService:
             except queue.Empty:
                 pass
             if self.phase is Phase.RUNNING and self._t_next is not None:
-                self._step(self._t_next, self._k_ref * self.T)
+                try:
+                    self._step(self._t_next, self._k_ref * self.T)
+                except LinkError as e:  # a vehicle fell silent: land/hold the others and stop
+                    log.error("stopping the run: %s", e)
+                    self.exit_code = 1
+                    self._stop.set()
+                    return
                 self._k_ref += 1
                 self._t_next += self.T
                 if self._k_ref >= n_steps:

@@ -18,7 +18,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from mavswarm.formation import bus_from_args, config_from_args, free_tcp_port, scenario_from_args
+from mavswarm.formation import bus_from_args, config_from_args, free_tcp_port, run_service, scenario_from_args
 from gcs.service import FormationService
 from sitl.launcher import Swarm, SwarmConfig, SwarmInterrupted, default_ready_timeout_s
 
@@ -67,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
         except SwarmInterrupted:
             return 0
         viewer = _start_viewer(args, zport)
-        code = service.run()
+        code = run_service(service)
         if log_dir is not None:
             print(f"demo: wrote {log_dir}/run.csv, metrics.json, latency.csv, vehicle-*.tlog", flush=True)
         return code

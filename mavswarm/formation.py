@@ -11,10 +11,12 @@ import argparse
 import logging
 import signal
 import socket
+import sys
 from pathlib import Path
 
 from gcs.control.follower_mpc import InfoPattern
 from gcs.links.bus_config import BusConfig
+from gcs.links.mavlink_link import LinkError
 from gcs.service import FormationService, ServiceConfig
 from sitl.ports import vehicle_port
 from sitl.scenarios import Scenario, resolve_scenario
@@ -62,6 +64,9 @@ def run_service(service: FormationService) -> int:
     old = {s: signal.signal(s, lambda *_: service.request_stop()) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         return service.run()
+    except LinkError as e:  # e.g. no vehicle answered: one line, not a traceback
+        print(f"mavswarm: error: {e}", file=sys.stderr, flush=True)
+        return 1
     finally:
         for s, h in old.items():
             signal.signal(s, h)
