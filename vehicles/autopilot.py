@@ -33,7 +33,6 @@ gains, speed limits and P4 settings are built into their controllers once, in th
 from __future__ import annotations
 
 import collections
-import enum
 import logging
 import math
 from dataclasses import dataclass, field, fields
@@ -44,6 +43,8 @@ from vehicles import frames
 from vehicles.attitude_mpc import AttitudeMpc, AttitudeMpcConfig, AttitudeMpcResult, AttitudeMpcStatus
 from vehicles.dynamics import KinematicView, gyro_omega
 from vehicles.params import QuadParams
+from vehicles.commands import (Arm, AttitudeSetpoint, Command, CommandResult, Failsafe, FlightMode, Land,
+                               LandedState, Reply, RotorSetpoint, SetMode, Severity, Takeoff)
 from vehicles.position_control import PositionController, PositionGains
 
 __all__ = [
@@ -55,98 +56,11 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 
-class FlightMode(enum.Enum):
-    HOLD = "hold"  # position hold (PX4 AUTO.LOITER / POSCTL with centred sticks)
-    TAKEOFF = "takeoff"
-    OFFBOARD = "offboard"
-    LAND = "land"
-
-
-class LandedState(enum.Enum):
-    ON_GROUND = "on_ground"
-    TAKING_OFF = "taking_off"
-    IN_AIR = "in_air"
-    LANDING = "landing"
-
-
-class Failsafe(enum.Enum):
-    NONE = "none"
-    OFFBOARD_LOST = "offboard_lost"
-    GCS_LOST = "gcs_lost"
-
-
-class CommandResult(enum.Enum):
-    ACCEPTED = "accepted"
-    DENIED = "denied"
-    FAILED = "failed"
-    UNSUPPORTED = "unsupported"
-
-
-class Severity(enum.IntEnum):
-    """MAV_SEVERITY values (common.xml), so events map 1:1 onto STATUSTEXT."""
-
-    EMERGENCY = 0
-    ALERT = 1
-    CRITICAL = 2
-    ERROR = 3
-    WARNING = 4
-    NOTICE = 5
-    INFO = 6
-    DEBUG = 7
-
-
-@dataclass(frozen=True, slots=True)
-class Reply:
-    result: CommandResult
-    reason: str = ""
-
-
-# --- typed commands (the MAVLink adapter decodes into these; they are validated in handle()) ---
-
-@dataclass(frozen=True, slots=True)
-class Arm:
-    arm: bool
-    force: bool = False
-
-
-@dataclass(frozen=True, slots=True)
-class SetMode:
-    mode: FlightMode
-
-
-@dataclass(frozen=True, slots=True)
-class Takeoff:
-    altitude_m: float | None = None  # above the current position; None: the configured one
-
-
-@dataclass(frozen=True, slots=True)
-class Land:
-    pass
-
-
-@dataclass(frozen=True, slots=True)
-class RotorSetpoint:
-    """Four rotor speeds in rad/s (rotor numbering of eq. (3)-(4)), applied as they are."""
-
-    omega_rad_s: np.ndarray
-
-
-@dataclass(frozen=True, slots=True)
-class AttitudeSetpoint:
-    """Attitude (body FLU -> world ENU, wxyz) and total thrust in N, tracked by P4."""
-
-    q_wxyz_enu_flu: np.ndarray
-    thrust_n: float
-
-
-Command = Arm | SetMode | Takeoff | Land | RotorSetpoint | AttitudeSetpoint
-
-
 @dataclass(frozen=True, slots=True)
 class AutopilotConfig:
     """Timeouts, speeds and gains (SI). Flat numbers, so they can be MAVLink parameters.
 
-    Default gains are tuned for the paper's quad (Table 1) with the default P4 (50 Hz, whose
+    Default gains are tuned for the paper's quad (Table 1) with the default P4 (25 Hz, whose
     10 deg attitude step takes ~0.5 s to 90 %: the horizontal loop must stay well below it,
     and ``kd_xy`` feeds back the acceleration the present attitude produces, which damps that
     lag). Measured on both plants: a 2 m horizontal step settles to 5 cm in 2.7 s with 2 cm

@@ -38,7 +38,7 @@ def test_control_math_and_onboard_controllers_use_no_clocks_or_io():
     pure = list((ROOT / "gcs" / "control").glob("*.py"))
     pure += [ROOT / "vehicles" / f"{m}.py" for m in
              ("params", "frames", "dynamics", "integrators", "translational", "plant",
-              "autopilot", "attitude_mpc", "position_control")]
+              "autopilot", "commands", "attitude_mpc", "position_control")]
     for path in pure:
         if not path.exists():
             continue
