@@ -11,11 +11,12 @@ all its vehicles share one clock. The vehicle starts at the step the clock is at
 starter does not replay the past) and then steps physics one 4 ms step at a time to catch
 up with the target time: it never skips a step, so if the machine cannot keep up, simulated
 time lags and the real-time factor drops (measured and logged every ``STATS_PERIOD_S``,
-reported as SYS_STATUS.load). Between steps it sleeps in ``select()`` on its socket, so a
-datagram wakes it at once and is handled at the current simulated time. To keep the CPU
-cost low it sleeps for a batch of ``WAKE_STEPS`` = 5 steps (20 ms, the grid of the 50 Hz
-streams and of the P4 samples) rather than for every step: that saves ~20 % of its CPU,
-and the simulated clock trails the target by at most 20 ms (the stamps show it).
+reported as SYS_STATUS.load). Between steps it sleeps in ``select()`` on its socket; a
+datagram wakes it at once, physics catches up, and the datagram is handled at the present
+simulated time. To keep the CPU cost low it otherwise wakes once per batch of
+``WAKE_STEPS`` = 5 steps (20 ms, the grid of the 50 Hz streams and of the P4 samples), or
+earlier when a stream is due off that grid, rather than for every step: that saves ~20 % of
+its CPU and delays no message, since streams sit on the absolute step grid.
 
 Every stream is scheduled in simulated steps and stamped with simulated time
 (``time_boot_ms``/``time_usec`` since the epoch), so at a speed-up of 4 a 50 Hz stream
@@ -134,8 +135,10 @@ class VehicleProcess:
         self._last_report: dict[str, float] = {}
         self._stop = False
         self._load_permille = 0
-        self._streams = [_Stream(mid, _ticks(s), _ticks(s), self._tick + 1 + i)
-                         for i, (mid, s) in enumerate(DEFAULT_INTERVALS_S.items())]
+        # Streams sit on the absolute step grid (multiples of their interval), so every vehicle of
+        # a swarm that shares the epoch samples its 50 Hz state at the same simulated instants.
+        self._streams = [_Stream(mid, _ticks(s), _ticks(s), -(-(self._tick + 1) // _ticks(s)) * _ticks(s))
+                         for mid, s in DEFAULT_INTERVALS_S.items()]
         self._next_due = min(s.next_tick for s in self._streams)
 
     # ------------------------------------------------------------------ time
@@ -158,17 +161,15 @@ class VehicleProcess:
         stats_wall, stats_sim, stats_cpu, periods = time.monotonic(), self.t_s, time.process_time(), 0
         housekeeping = time.monotonic()
         while not self._stop:
-            burst = 0
-            while (self._tick + 1) * DT_S <= self._target_s() and burst < MAX_BURST_STEPS:
-                self._step()
-                burst += 1
-            wait_s = 0.0 if burst == MAX_BURST_STEPS else max(
-                0.0, ((self._tick + WAKE_STEPS) * DT_S - self._target_s()) / self.speedup)
+            caught_up = self._catch_up()
+            wake_tick = min(((self._tick // WAKE_STEPS) + 1) * WAKE_STEPS, self._next_due)
+            wait_s = max(0.0, (wake_tick * DT_S - self._target_s()) / self.speedup) if caught_up else 0.0
             try:
                 readable, _, _ = select.select([self.sock], [], [], wait_s)
             except InterruptedError:  # pragma: no cover - PEP 475 retries, kept for safety
                 readable = []
             if readable:
+                self._catch_up()  # handle what came in at the present simulated time
                 self._receive()
             now = time.monotonic()
             if now - housekeeping >= 1.0:
@@ -189,6 +190,14 @@ class VehicleProcess:
         self.sock.close()
         log.info("vehicle %d stopped at t = %.3f s", self.sysid, self.t_s)
         return 0
+
+    def _catch_up(self) -> bool:
+        """Step physics up to the target time (at most MAX_BURST_STEPS); True when there."""
+        for _ in range(MAX_BURST_STEPS):
+            if (self._tick + 1) * DT_S > self._target_s():
+                return True
+            self._step()
+        return False
 
     def _step(self) -> None:
         ap, plant = self.autopilot, self.plant
@@ -359,7 +368,7 @@ class VehicleProcess:
             s.ticks = 0
         else:
             s.ticks = s.default_ticks if interval_us == 0 else _ticks(interval_us * 1e-6)
-            s.next_tick = self._tick + 1
+            s.next_tick = -(-(self._tick + 1) // s.ticks) * s.ticks
         log.info("stream %d: interval %s", msg_id, "off" if not s.ticks else f"{s.ticks * DT_S * 1e3:g} ms")
         self._next_due = min((x.next_tick for x in self._streams if x.ticks), default=1 << 62)
         return mav.MAV_RESULT_ACCEPTED
