@@ -3,7 +3,7 @@
 It translates at the boundary and nothing else (DESIGN.md sections 2-3):
 
 * inbound datagrams -> typed items (:func:`MavlinkDecoder.decode`): autopilot commands
-  (:class:`~vehicles.autopilot.Arm`, ``SetMode``, ``Land``, a takeoff request), setpoints
+  (:class:`~vehicles.commands.Arm`, ``SetMode``, ``Land``, a takeoff request), setpoints
   (``RotorSetpoint``, ``AttitudeSetpoint``) already converted to ENU/FLU and SI, parameter
   and stream requests, and the *reasons* for rejecting bad input (malformed bytes, unknown
   message ids, non-finite or out-of-range values). The decoder validates; it never applies.
@@ -31,7 +31,7 @@ import numpy as np  # noqa: E402
 from pymavlink.dialects.v20 import common as mav  # noqa: E402
 
 from vehicles import frames  # noqa: E402
-from vehicles.autopilot import (  # noqa: E402
+from vehicles.commands import (  # noqa: E402
     Arm, AttitudeSetpoint, CommandResult, Failsafe, FlightMode, Land, LandedState,
     RotorSetpoint, SetMode,
 )
@@ -149,7 +149,7 @@ class RequestMessage:
 class TakeoffRequest:
     """NAV_TAKEOFF in the world frame: ``z_enu_m`` absolute, or ``above_home_m``; neither = default.
 
-    The caller turns it into the autopilot's :class:`~vehicles.autopilot.Takeoff`, whose
+    The caller turns it into :class:`~vehicles.commands.Takeoff`, whose
     altitude is relative to where the vehicle is.
     """
 

@@ -49,7 +49,8 @@ from typing import Iterable
 import numpy as np
 
 from vehicles import mavlink_io as mio
-from vehicles.autopilot import Arm, Autopilot, AutopilotConfig, CommandResult, FlightMode, Land, SetMode, Takeoff
+from vehicles.autopilot import Autopilot, AutopilotConfig
+from vehicles.commands import Arm, CommandResult, FlightMode, Land, SetMode, Takeoff
 from vehicles.dynamics import DynamicsModel
 from vehicles.mavlink_io import mav
 from vehicles.param_table import ParamTable
