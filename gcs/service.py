@@ -15,14 +15,21 @@ costs one wake-up per step instead of N.
 
 Time. Steps follow the vehicles' simulated time: step k is due at t_k = t_0 + k T, and runs
 as soon as every hosted vehicle's telemetry is stamped at or after t_k, so the loop runs as
-fast as the vehicles' ``--speedup``. Latency compensation: a setpoint computed from a sample
-stamped t_s reaches the vehicle at t_s + L (L = telemetry age + solve + link, in sim time). L
-is measured every step (the link's TIMESYNC estimate of the vehicle's sim time when the
-setpoint is sent, minus the sample's stamp); its running median L^ is used to predict the
-sample forward to t_s + L^ with the model (the leader's 12-state eq. (1)-(4) under the rotor
-speeds being applied; a follower's x_tr under its commanded u_tr), and the step is solved as
-of that time (the leader's reference is read at t_ref + L^). The measured L goes to
-``latency.csv`` and ``metrics.json`` (``latency_ms``).
+fast as the vehicles' ``--speedup``. The first step is solved before the OFFBOARD switch
+(the vehicle, armed in HOLD, remembers its setpoint), so u_0 acts from the switch on, as in
+the offline runner from t = 0; t_0 is the switch.
+
+Latency compensation: a setpoint computed from a sample stamped t_s acts from t_s + L
+(telemetry age + solve + link, in sim time). Every step measures L (the link's TIMESYNC
+estimate of the vehicle's sim time when the setpoint is sent, plus half the round trip,
+minus the sample's stamp: ``latency.csv``, ``metrics.json`` ``latency_ms``). Before each
+solve the expected L^ is the larger of the running median and what has already elapsed
+since the sample plus the median solve time (capped at T; zero on the ground, which the
+models do not know). The sample is predicted forward by L^ with the model (the leader's
+12-state eq. (1)-(4) under the rotor speeds being applied; a follower's x_tr under its
+commanded u_tr), the leader's reference is read at t_ref + L^, and a follower's neighbour
+states are moved by L^ along their first planned input so that it compares positions at
+one time.
 
 Staleness. A neighbour whose data is older than ``stale_after_samples`` T (sim time) is
 reported (log, telemetry failsafe NEIGHBOUR_STALE) while its last plan is extrapolated
@@ -64,7 +71,7 @@ from gcs.metrics import compute_metrics, summary_ms, write_metrics
 from gcs.runlog import RunLogWriter, make_row, read_run_log
 from gcs.service_setpoints import SetpointStream
 from gcs.service_commands import Action, ActionKind, CommandContext, Phase, decide
-from gcs.service_support import (neighbour_data, predict_leader_view, predict_translational_view, view_of,
+from gcs.service_support import (advance_neighbour, neighbour_data, predict_leader_view, predict_translational_view, view_of,
                                  viewer_telemetry)
 from vehicles.dynamics import DynamicsModel
 from vehicles.params import PAPER_QUAD, QuadParams
@@ -72,6 +79,7 @@ from vehicles.params import PAPER_QUAD, QuadParams
 __all__ = ["ServiceConfig", "FormationService", "Phase"]
 
 log = logging.getLogger(__name__)
+_TELEMETRY_PERIOD_S = 0.02  # the vehicles' 50 Hz position/attitude streams (sim time)
 _WIRE = {InfoPattern.FULL: codec.InfoPattern.FULL, InfoPattern.LIMITED: codec.InfoPattern.LIMITED}
 
 
@@ -148,6 +156,7 @@ class FormationService:
         self._heard: dict[int, NeighbourData] = {}
         self._pre_step = False
         self.exit_code = 0
+        self._solve_s: list[float] = []  # the leader's P1 wall times (for the latency estimate)
         # One process for the whole swarm writes run.csv; one agent of a spread swarm run-<sysid>.csv.
         self._suffix = "" if set(self.hosted) == set(c.formation.agents) else \
             "-" + "-".join(str(a) for a in self.hosted)
@@ -344,13 +353,30 @@ class FormationService:
         log.info("OFFBOARD at t_sim = %.3f s (step %d solved at %.3f s)", t_sw, self._k_ref - 1, t_k)
 
     # ------------------------------------------------------------ one control step
-    def _latency_hat(self) -> float:
-        if not self.config.compensate_latency or not self.latency_s:
+    def _latency_hat(self, sysid: int | None = None, t_sample_s: float | None = None) -> float:
+        """Expected sample -> setpoint latency (sim s): the running median of the measured
+        ones, but at least what has already elapsed since this sample (the link's TIMESYNC
+        clock) plus the median solve time, so that the first steps and a late sample are
+        covered too. Capped at T: a burst of lag is not a model."""
+        if not self.config.compensate_latency or self._pre_step:  # pre-step: applied at the switch
             return 0.0
-        return min(float(np.median(self.latency_s[-20:])), self.T)  # a burst of lag is not a model
+        if sysid is not None and self.links[sysid].telemetry().landed_state is LandedState.ON_GROUND:
+            return 0.0  # the models know no ground: a prediction would sink into it
+        hat = float(np.median(self.latency_s[-20:])) if self.latency_s else 0.0
+        if sysid is not None and t_sample_s is not None:
+            link = self.links[sysid]
+            now = link.sim_time_now_estimate()
+            if now is not None:
+                solve = float(np.median(self._solve_s[-20:])) if self._solve_s else 0.0
+                hat = max(hat, now - t_sample_s + solve * link.sim_rate)
+        return min(max(0.0, hat), self.T)
 
     def _step(self, t_k: float, t_ref: float) -> None:
-        snaps = {s: link.wait_telemetry_after(t_k - 1e-6, 5.0 + 5.0 * self.T) for s, link in self.links.items()}
+        # Sample early by the expected latency, so the setpoint acts from about t_k (as offline).
+        lead = 0.0 if self._pre_step or not self.config.compensate_latency or not self.latency_s else \
+            min(float(np.median(self.latency_s[-20:])), 0.5 * self.T)
+        t_wait = t_k - lead - (0.5 * _TELEMETRY_PERIOD_S if lead > 0.0 else 0.0)
+        snaps = {s: link.wait_telemetry_after(t_wait - 1e-6, 5.0 + 5.0 * self.T) for s, link in self.links.items()}
         views = {s: view_of(sn, self.config.model) for s, sn in snaps.items()}
         for j, m in self.bus.latest_states().items():  # kept here too: a vanished agent's data ages
             if j not in self._heard or m.t_sim_s >= self._heard[j].t_s:
@@ -369,9 +395,11 @@ class FormationService:
             rotors = snaps[self.leader_id].rotor_rad_s
             last_w = self._last.get(self.leader_id, {}).get(
                 "omega", np.array(rotors) if rotors is not None else np.zeros(4))
+            lat = self._latency_hat(self.leader_id, snaps[self.leader_id].t_sim_s)
             pv = predict_leader_view(lead_view, last_w, lat, self.config.params, self.config.model)
             try:
                 ls = self.leader.step(t_k, pv, time.perf_counter, t_ref_s=t_ref + late + lat)
+                self._solve_s.append(ls.solve_s)
                 if ls.result.fallback is not None:
                     log.warning("leader P1 fallback %s at t = %.2f s from x0 = %s", ls.result.fallback,
                                 t_ref, np.round(leader_state(pv), 4).tolist())
@@ -380,7 +408,7 @@ class FormationService:
                 self.leader.mpc.reset()
                 ls = None
         if self.leader is not None and ls is not None:
-            ls_pub = NeighbourData.publish(self.leader_id, translational_state(lead_view), ls.published.u_plan,
+            ls_pub = NeighbourData.publish(self.leader_id, translational_state(pv), ls.published.u_plan,
                                            t_k, self.info)
             self.setpoints.rotors(self.links[self.leader_id], ls.omega_rad_s)
             self._note_latency(t_k, self.leader_id, snaps[self.leader_id].t_sim_s)
@@ -398,15 +426,18 @@ class FormationService:
                 continue
             v = views[i]
             u_last = self._last.get(i, {}).get("u_tr", np.zeros(3))
-            fs = agent.step(t_k, predict_translational_view(v, u_last, lat), heard, yaw_ref, time.perf_counter,
-                            now_s=t_k)
+            lat = self._latency_hat(i, snaps[i].t_sim_s)
+            ahead = snaps[i].t_sim_s + lat - t_k  # where past t_k the predicted state is (~0)
+            near = {j: advance_neighbour(heard[j], ahead) for j in agent.neighbours} if ahead > 0 else heard
+            pv_i = predict_translational_view(v, u_last, lat)
+            fs = agent.step(t_k, pv_i, near, yaw_ref, time.perf_counter, now_s=t_k)
             self.setpoints.attitude(self.links[i], fs.q_wxyz_enu_flu, fs.thrust_n)
             self._note_latency(t_k, i, snaps[i].t_sim_s)
             target = p_lead + self.formation.slot(i)
             err = float(np.linalg.norm(v.p_enu_m - target))
             att = angle_error_rad(v.euler_rad, lead_view.euler_rad) if lead_view is not None else math.nan
             self._last[i] = {"u_tr": fs.result.u_tr, "solve_s": fs.solve_s, "error_m": err, "target": target}
-            pub = NeighbourData.publish(i, translational_state(v), fs.result.plan, t_k, self.info)
+            pub = NeighbourData.publish(i, translational_state(pv_i), fs.result.plan, t_k, self.info)
             published[i] = (pub, ("follower", target, fs.euler_ref_rad, err, att, fs.solve_s,
                                   fs.result.status.name, fs.result.fallback))
         if not self._pre_step:

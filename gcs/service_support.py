@@ -20,7 +20,7 @@ from vehicles.dynamics import DynamicsModel, KinematicView, paper_derivative, vi
 from vehicles.integrators import rk4_step
 from vehicles.params import QuadParams
 
-__all__ = ["view_of", "predict_leader_view", "predict_translational_view", "neighbour_data",
+__all__ = ["view_of", "predict_leader_view", "predict_translational_view", "neighbour_data", "advance_neighbour",
            "viewer_telemetry", "wire_mode"]
 
 
@@ -68,6 +68,18 @@ def neighbour_data(msg: StateFull | StateLimited, info: InfoPattern) -> Neighbou
     else:
         plan = np.array(msg.u_tr_first_m_s2)
     return NeighbourData(msg.sysid, np.array(msg.x_tr), plan, msg.t_sim_s)
+
+
+def advance_neighbour(data: NeighbourData, dt_s: float) -> NeighbourData:
+    """``data`` with its x_tr moved ``dt_s`` along its first planned input, stamp kept: when a
+    follower predicts its own state by the latency L, its neighbours' predicted trajectories
+    must move by L too, or it compares positions at different times."""
+    if dt_s <= 0.0:
+        return data
+    u = np.asarray(data.u_plan, dtype=float).reshape(-1, 3)[0]
+    x = np.asarray(data.x_tr, dtype=float)
+    p = x[:3] + x[3:] * dt_s + 0.5 * u * dt_s * dt_s
+    return NeighbourData(data.sysid, np.concatenate([p, x[3:] + u * dt_s]), data.u_plan, data.t_s)
 
 
 def wire_mode(snap: VehicleTelemetry) -> WireMode:
