@@ -140,7 +140,8 @@ class FormationService:
         self._stop = threading.Event()
         self._actions: queue.Queue[Action] = queue.Queue()
         self.phase = Phase.IDLE
-        self.latency_s: list[float] = []
+        self.latency_s: list[float] = []  # sample stamp -> setpoint at the vehicle, sim s
+        self.offset_s: list[float] = []  # setpoint at the vehicle - t_k (the grid), sim s
         self.stale_events: list[tuple[float, int, int]] = []  # (t_sim, follower, neighbour)
         self.held_followers: set[int] = set()
         self.reengaged = 0
@@ -239,7 +240,7 @@ class FormationService:
             if c.log_dir is not None:
                 self._out = RunLogWriter(Path(c.log_dir) / f"run{self._suffix}.csv")
                 self._lat_file = open(Path(c.log_dir) / f"latency{self._suffix}.csv", "w", buffering=1)
-                self._lat_file.write("t_s,sysid,latency_ms\n")
+                self._lat_file.write("t_sim_s,sysid,latency_ms,offset_from_t_k_ms\n")
             threading.Thread(target=self._telemetry_loop, name="viewer-telemetry", daemon=True).start()
             if c.autostart:
                 self._autostart()
@@ -479,10 +480,12 @@ class FormationService:
         if now is None:
             return
         rtt = link.rtt_s or 0.0  # + the one-way trip to the vehicle, in its sim seconds
-        lat = max(0.0, now - t_sample_s + 0.5 * rtt * link.sim_rate)
+        at_vehicle = now + 0.5 * rtt * link.sim_rate
+        lat = max(0.0, at_vehicle - t_sample_s)
         self.latency_s.append(lat)
+        self.offset_s.append(at_vehicle - t_k)
         if self._lat_file is not None:
-            self._lat_file.write(f"{t_k!r},{sysid},{1e3 * lat!r}\n")
+            self._lat_file.write(f"{t_k!r},{sysid},{1e3 * lat!r},{1e3 * (at_vehicle - t_k)!r}\n")
 
     def _fresh_enough(self, i: int, agent: FollowerAgent, heard: Mapping[int, NeighbourData], t_k: float) -> bool:
         """Staleness by sim-time age: report past stale_after, HOLD the follower past hold_after."""
@@ -567,6 +570,7 @@ class FormationService:
             rlog, scenario=c.scenario_name, info=self.info.value, duration_s=c.duration_s,
             omega_limits_rad_s=(c.params.omega_min_rad_s, c.params.omega_max_rad_s),
             extra={"live": True, "control_steps": self._steps, "latency_ms": summary_ms(lat),
+                   "setpoint_offset_from_t_k_ms": summary_ms(np.abs(np.array(self.offset_s)) * 1e3),
                    "stale_events": len(self.stale_events), "offboard_reentries": self.reengaged,
                    "setpoint_keepalives": self.setpoints.resent, "held_followers": sorted(self.held_followers),
                    "latency_compensation": c.compensate_latency})
