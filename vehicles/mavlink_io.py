@@ -43,7 +43,7 @@ __all__ = [
     "flight_mode_from_px4", "Snapshot", "TelemetryEncoder", "MavlinkDecoder", "STREAMABLE",
     "Malformed", "UnknownMessage", "GcsHeartbeat", "CommandRequest", "Setpoint", "BadSetpoint", "SetpointProblem",
     "SetInterval", "GetInterval", "TakeoffRequest", "RequestMessage", "Unsupported", "Invalid", "ParamList",
-    "ParamRead", "ParamSet", "TimesyncRequest", "LegacySetMode", "MAV_RESULT_OF",
+    "ParamRead", "ParamSet", "TimesyncRequest", "LegacySetMode", "MissionListRequest", "MAV_RESULT_OF",
 ]
 
 COMPONENT_ID = mav.MAV_COMP_ID_AUTOPILOT1
@@ -222,13 +222,22 @@ class TimesyncRequest:
 
 
 @dataclass(frozen=True, slots=True)
+class MissionListRequest:
+    """A ground station asking for the mission (QGroundControl does on connect): we have none."""
+
+    src_sysid: int
+    src_compid: int
+    mission_type: int
+
+
+@dataclass(frozen=True, slots=True)
 class LegacySetMode:
     mode: FlightMode | None
     custom_mode: int
 
 
 Inbound = Union[Malformed, UnknownMessage, GcsHeartbeat, CommandRequest, Setpoint, BadSetpoint,
-                ParamList, ParamRead, ParamSet, TimesyncRequest, LegacySetMode]
+                ParamList, ParamRead, ParamSet, TimesyncRequest, LegacySetMode, MissionListRequest]
 
 
 def _finite(*xs: float) -> bool:
@@ -292,6 +301,10 @@ class MavlinkDecoder:
             return ParamSet(_text(m.param_id), float(m.param_value)) if self._for_us(m.target_system, m.target_component) else None
         if mid == mav.MAVLINK_MSG_ID_TIMESYNC:
             return TimesyncRequest(int(m.ts1)) if m.tc1 == 0 else None
+        if mid == mav.MAVLINK_MSG_ID_MISSION_REQUEST_LIST:
+            if not self._for_us(m.target_system, m.target_component):
+                return None
+            return MissionListRequest(m.get_srcSystem(), m.get_srcComponent(), int(getattr(m, "mission_type", 0)))
         if mid == mav.MAVLINK_MSG_ID_SET_MODE:
             if not self._for_us(m.target_system):
                 return None
@@ -511,6 +524,9 @@ class TelemetryEncoder:
 
     def timesync(self, tc1_ns: int, ts1: int) -> bytes:
         return self.pack(mav.MAVLink_timesync_message(tc1_ns, ts1))
+
+    def mission_count_empty(self, target_sysid: int, target_compid: int, mission_type: int) -> bytes:
+        return self.pack(mav.MAVLink_mission_count_message(target_sysid, target_compid, 0, mission_type))
 
     def message_interval(self, msg_id: int, interval_us: int) -> bytes:
         return self.pack(mav.MAVLink_message_interval_message(msg_id, interval_us))

@@ -306,6 +306,8 @@ class VehicleProcess:
             self._param_set(item)
         elif isinstance(item, mio.TimesyncRequest):
             self._send(self._encoder.timesync(int(round(t * 1e9)), item.ts1))
+        elif isinstance(item, mio.MissionListRequest):
+            self._send(self._encoder.mission_count_empty(item.src_sysid, item.src_compid, item.mission_type))
         elif isinstance(item, mio.LegacySetMode):
             if item.mode is None:
                 c.commands += 1

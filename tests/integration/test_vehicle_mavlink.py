@@ -152,6 +152,8 @@ def test_request_message_version_home_and_unsupported(ground):
     assert command(conn, mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_BATTERY_STATUS).result == \
         mav.MAV_RESULT_UNSUPPORTED
     assert command(conn, mav.MAV_CMD_DO_FLIGHTTERMINATION, 1).result == mav.MAV_RESULT_UNSUPPORTED
+    conn.mav.mission_request_list_send(SYSID, 1, 0)  # QGroundControl asks on connect: no mission here
+    assert wait_msg(conn, "MISSION_COUNT").count == 0
 
 
 def test_timesync_answered_with_sim_time(ground):

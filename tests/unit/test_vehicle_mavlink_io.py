@@ -75,6 +75,7 @@ def test_addressing_and_commands():
     assert tko.request == mio.TakeoffRequest(above_home_m=3.0)
     [unk] = decode(mav.MAVLink_command_long_message(SYSID, 1, 31000, 0, 0, 0, 0, 0, 0, 0, 0))
     assert isinstance(unk.request, mio.Unsupported)
+    assert decode(mav.MAVLink_mission_request_list_message(SYSID, 1, 0)) == [mio.MissionListRequest(255, 190, 0)]
 
 
 def test_malformed_and_unknown():
