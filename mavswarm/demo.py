@@ -19,22 +19,37 @@ import sys
 from pathlib import Path
 
 from mavswarm.formation import bus_from_args, config_from_args, free_tcp_port, run_service, scenario_from_args
+from gcs.links.bus_config import BusConfig
 from gcs.service import FormationService
 from sitl.launcher import Swarm, SwarmConfig, SwarmInterrupted, default_ready_timeout_s
 
-__all__ = ["run"]
+__all__ = ["run", "viewer_endpoint"]
 
 log = logging.getLogger(__name__)
 
 
-def _start_viewer(args: argparse.Namespace, zenoh_port: int) -> subprocess.Popen | None:
+def viewer_endpoint(bus: BusConfig) -> str:
+    """Where the viewer connects: the service's first listen endpoint, a wildcard host
+    (``0.0.0.0``, ``[::]``) rewritten to loopback since the viewer runs on this machine."""
+    if not bus.listen:
+        raise ValueError("the demo's service listens on no Zenoh endpoint: the viewer could not reach it")
+    proto, _, addr = bus.listen[0].partition("/")
+    host, sep, port = addr.rpartition(":")
+    if host in ("0.0.0.0", ""):
+        host = "127.0.0.1"
+    elif host in ("[::]", "::"):
+        host = "[::1]"
+    return f"{proto}/{host}{sep}{port}"
+
+
+def _start_viewer(args: argparse.Namespace, endpoint: str) -> subprocess.Popen | None:
     if args.headless:
         return None
     if importlib.util.find_spec("web") is None or importlib.util.find_spec("web.app") is None:
         print("viewer not available (no web.app); flying headless", flush=True)
         return None
     cmd = [sys.executable, "-m", "mavswarm", "view", f"--port={args.port}",
-           f"--zenoh-connect=tcp/127.0.0.1:{zenoh_port}", f"--swarm={args.swarm}"]
+           f"--zenoh-connect={endpoint}", f"--swarm={args.swarm}"]
     print(f"viewer on http://127.0.0.1:{args.port}", flush=True)
     return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, process_group=0)
 
@@ -60,13 +75,13 @@ def run(args: argparse.Namespace) -> int:
     try:
         swarm.start()
         print(f"demo: {scenario.name}, {len(scenario.starts)} vehicles, info {args.info}, speedup "
-              f"{args.speedup}, zenoh tcp/127.0.0.1:{zport}, pids "
+              f"{args.speedup}, zenoh listen {','.join(bus.listen)}, pids "
               f"{','.join(str(p) for p in swarm.pids.values())}", flush=True)
         try:
             swarm.wait_ready(default_ready_timeout_s(len(scenario.starts)))
         except SwarmInterrupted:
             return 0
-        viewer = _start_viewer(args, zport)
+        viewer = _start_viewer(args, viewer_endpoint(bus))
         code = run_service(service)
         if log_dir is not None:
             print(f"demo: wrote {log_dir}/run.csv, metrics.json, latency.csv, vehicle-*.tlog", flush=True)

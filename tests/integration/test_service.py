@@ -239,3 +239,38 @@ def test_viewer_commands_over_zenoh_drive_the_service(tmp_path):
                 assert poll_until(lambda: mode(1) is WireMode.LAND, 60), svc.text()
         finally:
             assert svc.stop() == 0, svc.text()
+
+
+def test_demo_viewer_connects_where_the_service_listens(tmp_path):
+    """``mavswarm demo --zenoh-listen tcp/0.0.0.0:P`` (not headless): the viewer process is
+    told to connect to tcp/127.0.0.1:P, and a bus connected the same way sees the service."""
+    from gcs.links.bus_config import BusConfig
+    from gcs.links.keys import Role
+    from gcs.links.zenoh_bus import ZenohBus, poll_until
+
+    zport, http = free_tcp_port(), free_tcp_port()
+    demo = Proc(["demo", "--scenario=line", "--speedup=2", f"--base-port={free_base_port(3)}",
+                 f"--zenoh-listen=tcp/0.0.0.0:{zport}", f"--port={http}", "--log-level=WARNING"],
+                tmp_path / "demo.log")
+    children: list[psutil.Process] = []
+
+    def viewer() -> psutil.Process | None:
+        try:
+            kids = psutil.Process(demo.p.pid).children(recursive=True)
+        except psutil.Error:
+            return None
+        children[:] = kids
+        return next((k for k in kids if "view" in k.cmdline()[3:4]), None)
+
+    try:
+        assert poll(lambda: viewer() is not None, 150, demo), demo.text()
+        connect = [a.split("=", 1)[1] for a in viewer().cmdline() if a.startswith("--zenoh-connect=")]
+        assert connect == [f"tcp/127.0.0.1:{zport}"], viewer().cmdline()
+        with ZenohBus(BusConfig(swarm="default", connect=tuple(connect)), node_id=9) as bus:
+            bus.watch_alive()
+            assert poll_until(lambda: (Role.SERVICE, 0) in bus.alive(), 90), demo.text()
+            assert poll_until(lambda: (Role.LEADER, 1) in bus.alive(), 30), demo.text()
+    finally:
+        demo.stop(signal.SIGINT, grace_s=60)
+        psutil.wait_procs(children, timeout=10)
+        kill_tree(children)
