@@ -7,7 +7,8 @@ minimises the paper's cost (15) with the ERRATA sign,
         + sum_{h=0..N-1} ||u_i(h)||^2_R,
 
 (the h = 0 term is fixed by the measured state and dropped), subject to u_i in U_tr =
-``feasible_accel_box(params)`` and z >= z_min on the predicted positions. ``d_ij`` is
+``feasible_accel_box(params)``, z >= z_min on the predicted positions and the state set X_tr
+(a per-axis box on the predicted velocities, below). ``d_ij`` is
 follower i's offset from neighbour j: the target is ``p_i = p_j + d_ij`` (see
 ``gcs/control/formation.py`` for the sign convention). y_j^ is neighbour j's *assumed*
 trajectory, built from what j published one sample ago (eq. (16)-(17) with ERRATA item 4):
@@ -25,12 +26,29 @@ Design choices (where the paper is open):
   until k+2, which wastes a sample of the horizon and mispredicts every position by T^2/2 u.
 * Condensed QP: the decision is U = [u_0..u_{N-1}] (3N). Everything is linear in the follower's
   state and in the neighbours' assumed start states and inputs, so the Hessian and the
-  constraint matrix are constant; each step is two matvecs + ``update(q, l)`` + ``solve()``.
+  constraint matrix are constant; each step is a few matvecs + ``update(q, l, u)`` + ``solve()``.
+  One extra variable s, fixed to 1 by its own row and absent from the cost, keeps osqp's adaptive
+  rho from stalling when the optimum is U = 0 (see the constructor).
 * z >= z_min is a HARD constraint on the predicted positions, relaxed to what is reachable:
   ``z(h) >= min(z_min, zmax(h) - 1 cm)``, where zmax(h) is the height reached with full
   upward thrust at every step (z is monotone in every u_z, so that plan attains every
   zmax(h) at once). The QP is therefore always feasible (on the ground, falling, or below
   ground) and the bound is exact whenever it can be met; no slack variables, no penalty tuning.
+* X_tr (ERRATA: chosen with U_tr from the vehicle's limits) is a box on the predicted
+  velocities, |v_x|, |v_y| <= v_xy_max and |v_z| <= v_z_max, for h = 1..N: a polytope, so it
+  stays linear in U (v_h = v_0 + T sum_{m<h} u_m). Why it is needed: the cost only looks 3 s
+  ahead, and stopping from v at the box's 2.14 m/s^2 takes v / 2.14 s. Without X_tr a follower
+  far from its target (a long chain of a 10-follower V) speeds up to ~18 m/s, cannot see within
+  the horizon that it must brake (~8 s), overshoots by tens of metres, saturates the other way
+  and stays in a +-80 m limit cycle. The defaults keep the stop inside about half the horizon:
+  horizontally 3.5 m/s stops at 2.14 m/s^2 in 1.6 s (3 s horizon: 6.4 m/s would use it all);
+  vertically the weak direction is braking a descent with u_z <= 0.8 m/s^2, and 1.5 m/s
+  stops in 1.9 s (a climb brakes at 4 m/s^2). Both sit above what the paper's examples fly
+  (leaders at 0.35 and 0.63 m/s) so the formation can still catch up. Set ``math.inf`` to
+  drop a bound. Like z, the bound is relaxed to what is reachable: if the measured speed
+  already exceeds it, v_h's bound is widened to the velocity reached by braking with the full
+  box from v_0 (plus 1 mm/s), so the QP never becomes infeasible and the plan brakes; the z
+  reachability above is computed with the capped upward speed, so both hold together.
 * P3's default prediction is ZERO_INPUT (the paper's equation). On Example One the two
   variants are within a sample or two of each other, but on a graph with mutual
   follower-follower edges (``v_formation`` with cross links) CONSTANT_INPUT makes the pairs
@@ -67,6 +85,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 _Z_MARGIN_M = 0.01  # how far below the reachable height the relaxed z bound sits
+_V_MARGIN_M_S = 1e-3  # how far outside the full-brake velocity a relaxed speed bound sits
 
 
 class InfoPattern(enum.Enum):
@@ -179,6 +198,8 @@ class FollowerMpcConfig:
     prediction: NeighbourPrediction = NeighbourPrediction.ZERO_INPUT  # P3 only; see the module doc
     discretisation: Discretisation = Discretisation.ZERO_ORDER_HOLD
     z_min_m: float = 0.0
+    v_xy_max_m_s: float = 3.5  # X_tr: |v_x|, |v_y| bound on the predictions (see the module doc)
+    v_z_max_m_s: float = 1.5  # X_tr: |v_z| bound
     warm_start: bool = True
     eps_abs: float = 1e-5
     eps_rel: float = 1e-5
@@ -195,6 +216,10 @@ class FollowerMpcConfig:
                 raise ValueError(f"FollowerMpcConfig.{name} must be a finite number, got {v!r}")
         if self.sample_s <= 0.0 or self.q <= 0.0 or self.p < 0.0 or self.r <= 0.0:
             raise ValueError("FollowerMpcConfig needs sample_s > 0, q > 0, p >= 0, r > 0")
+        for name in ("v_xy_max_m_s", "v_z_max_m_s"):  # inf drops the bound
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v) or v <= 0.0:
+                raise ValueError(f"FollowerMpcConfig.{name} must be a positive speed (or inf), got {v!r}")
         if self.eps_abs <= 0.0 or self.eps_rel < 0.0:
             raise ValueError("FollowerMpcConfig needs eps_abs > 0 and eps_rel >= 0")
         for name, lo in (("horizon", 1), ("max_iter", 1)):
@@ -327,20 +352,43 @@ class FollowerMpc:
         self._w = np.repeat(np.r_[np.full(n - 1, config.q), config.p], 3)
         sz, az = phi[1:, 2, :], gamma[1:, 2, :]
         self._sz = sz
-        self._z_reach = az @ np.tile(self.box.upper, n)  # zmax(h) - z-part of Phi x0
         self._box_lo, self._box_hi = np.tile(self.box.lower, (n, 1)), np.tile(self.box.upper, (n, 1))
-        self._lower = np.r_[np.tile(self.box.lower, n), np.zeros(n)]
-        self._upper = np.r_[np.tile(self.box.upper, n), np.full(n, np.inf)]
-        a_con = sparse.vstack([sparse.eye(3 * n), sparse.csc_matrix(az)], format="csc")
+        # X_tr: v_h = v_0 + Gv U (h = 1..N); the full-box velocity change by h; the speed box.
+        av = gamma[1:, 3:6, :].reshape(3 * n, 3 * n)
+        steps = config.sample_s * np.arange(1, n + 1)[:, None]
+        self._dv_hi = steps * self.box.upper
+        self._dv_lo_margin = steps * self.box.lower + _V_MARGIN_M_S
+        self._dv_hi_margin = self._dv_hi - _V_MARGIN_M_S
+        self._q_ext = np.zeros(3 * n + 1)
+        self._v_max = np.tile([config.v_xy_max_m_s, config.v_xy_max_m_s, config.v_z_max_m_s], (n, 1))
+        # Highest z(h) inside U_tr and X_tr: climb at full u_z up to the (relaxed) speed cap. The cap
+        # never rises with h, so that plan's v(h) - v_0 = min(h T u_z,max, cap(h) - v_0), and
+        # z(h) - (z_0 + h T v_0) = Mz @ (v(1..N) - v_0), exact for either discretisation.
+        t = config.sample_s
+        if config.discretisation is Discretisation.ZERO_ORDER_HOLD:  # p+ = p + T (v + v+) / 2
+            self._z_of_dv = t * (np.tril(np.ones((n, n)), 0) - 0.5 * np.eye(n))
+        else:  # p+ = p + T v
+            self._z_of_dv = t * np.tril(np.ones((n, n)), -1)
+        # Rows: U_tr box (3N) | z(h) (N) | v(h) (3N) | the constant s = 1 (1, see below).
+        self._lower = np.r_[np.tile(self.box.lower, n), np.zeros(n), -self._v_max.ravel(), 1.0]
+        self._upper = np.r_[np.tile(self.box.upper, n), np.full(n, np.inf), self._v_max.ravel(), 1.0]
+        self._v_lo_dev = self._lower[4 * n:7 * n].reshape(n, 3)  # views: filled in place each step
+        self._v_hi_dev = self._upper[4 * n:7 * n].reshape(n, 3)
+        # The extra variable s, fixed to 1 and absent from the cost, changes no solution. It keeps
+        # osqp's adaptive rho sane when the optimum is U = 0 with active rows (a target under the
+        # ground, sitting at z = 0): osqp normalises the primal residual by max|A x|, which is then
+        # ~0, drives rho to its 1e6 ceiling and stalls (4000+ iterations); with s, max|A x| >= 1.
+        a_con = sparse.block_diag([sparse.vstack([sparse.eye(3 * n), sparse.csc_matrix(az),
+                                                  sparse.csc_matrix(av)]), sparse.eye(1)], format="csc")
         self._offsets: dict[int, np.ndarray] = {}
         self._apply_offsets(_validate_offsets(offsets))
         hess = self._hessian()
         self._p_rows, self._p_cols = np.nonzero(np.triu(np.ones_like(hess)) * (np.abs(hess) > 0))
         p_upper = sparse.csc_matrix((hess[self._p_rows, self._p_cols], (self._p_rows, self._p_cols)),
-                                    shape=hess.shape)
+                                    shape=(3 * n + 1, 3 * n + 1))
         self._p_order = np.lexsort((self._p_rows, self._p_cols))  # CSC order of (row, col) pairs
         self._solver = osqp.OSQP()
-        self._solver.setup(p_upper, np.zeros(3 * n), a_con, self._lower, self._upper, verbose=False,
+        self._solver.setup(p_upper, np.zeros(3 * n + 1), a_con, self._lower, self._upper, verbose=False,
                            eps_abs=config.eps_abs, eps_rel=config.eps_rel, max_iter=config.max_iter,
                            warm_starting=config.warm_start, polishing=False)
         self._last_plan: np.ndarray | None = None
@@ -404,15 +452,19 @@ class FollowerMpc:
             u_hat_sum += uh.ravel()
         n_nb = len(self._offsets)
         q = self._g_sx @ (x0 - x_hat_sum / n_nb) - self._g_su @ (u_hat_sum / n_nb) - self._q_offset
-        z_now = self._sz @ x0
-        lz = np.minimum(cfg.z_min_m, z_now + self._z_reach - _Z_MARGIN_M) - z_now
-        self._lower[3 * n:] = lz
-        self._solver.update(q=q, l=self._lower)
+        # X_tr as bounds on v(h) - v_0, widened to full braking when |v_0| is already too high.
+        v0 = x0[3:6]
+        np.maximum(self._v_max - v0, self._dv_lo_margin, out=self._v_hi_dev)
+        np.minimum(-self._v_max - v0, self._dv_hi_margin, out=self._v_lo_dev)
+        dz_top = self._z_of_dv @ np.minimum(self._dv_hi[:, 2], self._v_hi_dev[:, 2])
+        self._lower[3 * n:4 * n] = np.minimum(cfg.z_min_m - self._sz @ x0, dz_top - _Z_MARGIN_M)
+        self._q_ext[:3 * n] = q
+        self._solver.update(q=self._q_ext, l=self._lower, u=self._upper)
         res = self._solver.solve(raise_error=False)
         status = _OSQP_STATUS.get(res.info.status_val, FollowerMpcStatus.SOLVER_ERROR)
         fallback = FollowerFallback.NONE
         if status.usable and np.isfinite(res.x).all():
-            plan = np.minimum(np.maximum(res.x.reshape(n, 3), self._box_lo), self._box_hi)
+            plan = np.minimum(np.maximum(res.x[:3 * n].reshape(n, 3), self._box_lo), self._box_hi)
             self._last_plan, self._failures = plan, 0
         else:
             self._failures += 1

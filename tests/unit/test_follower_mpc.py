@@ -159,6 +159,88 @@ def test_ground_start_and_falling_below_ground_stay_feasible() -> None:
     np.testing.assert_allclose(falling.plan[:, 2], BOX.up_max_m_s2, atol=1e-3)  # climbs as hard as it can
 
 
+# --- the state set X_tr: a box on the predicted velocities ------------------------------------
+V_XY, V_Z = FollowerMpcConfig().v_xy_max_m_s, FollowerMpcConfig().v_z_max_m_s
+V_MAX = np.array([V_XY, V_XY, V_Z])
+
+
+@pytest.mark.parametrize("info", list(InfoPattern))
+def test_velocity_bound_holds_on_random_problems(info) -> None:
+    rng = np.random.default_rng(11)
+    mpc = FollowerMpc(PAPER_QUAD, {1: [2, 0, 2], 3: [4, 0, -3]}, FollowerMpcConfig(info=info))
+    fastest = np.zeros(3)
+    for _ in range(200):
+        x0 = np.r_[rng.uniform(-30, 30, 2), rng.uniform(0, 20), rng.uniform(-V_MAX, V_MAX)]  # inside X_tr
+        nbs = {j: _nd(j, np.r_[rng.uniform(-30, 30, 2), rng.uniform(0, 20), rng.uniform(-2, 2, 3)],
+                      rng.uniform(BOX.lower, BOX.upper, (10, 3)))
+               for j in (1, 3)}
+        res = mpc.solve(x0, nbs)
+        assert res.status is FollowerMpcStatus.SOLVED and res.fallback is FollowerFallback.NONE
+        v = np.abs(res.x_pred[1:, 3:6])
+        assert np.all(v <= V_MAX + 1e-3), (x0, v.max(axis=0))
+        assert np.all(res.plan >= BOX.lower - 1e-12) and np.all(res.plan <= BOX.upper + 1e-12)
+        fastest = np.maximum(fastest, v.max(axis=0))
+    np.testing.assert_allclose(fastest, V_MAX, atol=1e-3)  # the targets are far: the bound is reached
+
+
+@pytest.mark.parametrize("v0", [[10.0, 0.0, 0.0], [-7.0, 8.0, -3.0], [0.0, 0.0, 4.0]])
+def test_start_above_the_bound_is_feasible_and_brakes(v0) -> None:
+    mpc = FollowerMpc(PAPER_QUAD, {1: [2, 0, 2]}, FollowerMpcConfig())
+    v0 = np.asarray(v0)
+    target = 40.0 * np.sign(v0)  # ahead: the cost alone would keep going
+    leader = {1: _nd(1, np.r_[target[:2] - [2, 0], 20.0 + target[2] - 2, 0, 0, 0], np.zeros((10, 3)))}
+    res = mpc.solve(np.r_[0.0, 0.0, 20.0, v0], leader)
+    assert res.status is FollowerMpcStatus.SOLVED and res.fallback is FollowerFallback.NONE
+    speed = np.abs(res.x_pred[:, 3:6])
+    h = np.arange(11)[:, None]
+    brake = np.where(v0 > 0, -BOX.lower, BOX.upper)  # the box's deceleration on each axis
+    reachable = np.maximum(V_MAX, np.abs(v0) - h * T * brake + 1e-3)
+    assert np.all(speed <= reachable + 1e-3), speed
+    fast = np.abs(v0) > V_MAX
+    assert np.all(np.sign(res.u_tr[fast]) == -np.sign(v0[fast]))  # decelerates now
+    # Closed loop of the ideal double integrator: braking at the box until below the bound.
+    a, b = transition_matrices(T, Discretisation.ZERO_ORDER_HOLD)
+    x = np.r_[0.0, 0.0, 20.0, v0]
+    for k in range(1, 16):
+        x = a @ x + b @ mpc.solve(x, leader).u_tr
+        # each step re-widens from the measured speed by the 1 mm/s margin
+        assert np.all(np.abs(x[3:6]) <= np.maximum(V_MAX, np.abs(v0) - k * T * brake + k * 1e-3) + 1e-3), (k, x)
+    assert np.all(np.abs(x[3:6]) <= V_MAX + 1e-3)
+
+
+def _far_start_loop(cfg: FollowerMpcConfig, start) -> tuple[np.ndarray, np.ndarray]:
+    a, b = transition_matrices(T, Discretisation.ZERO_ORDER_HOLD)
+    mpc = FollowerMpc(PAPER_QUAD, {1: [0.0, 0.0, 2.0]}, cfg)
+    leader = {1: _nd(1, np.zeros(6), np.zeros((10, 3)))}  # hovering at the origin
+    xs = [np.r_[start, 0.0, 0.0, 0.0]]
+    for _ in range(150):
+        res = mpc.solve(xs[-1], leader)
+        assert res.status.usable and res.fallback is FollowerFallback.NONE
+        xs.append(a @ xs[-1] + b @ res.u_tr)
+    xs = np.array(xs)
+    return xs, np.linalg.norm(xs[:, :3] - [0.0, 0.0, 2.0], axis=1)
+
+
+def test_large_offset_converges_within_the_bound() -> None:
+    start = [30.0, -20.0, 12.0]
+    xs, err = _far_start_loop(FollowerMpcConfig(), start)
+    assert np.all(np.abs(xs[:, 3:6]) <= V_MAX + 1e-3), np.abs(xs[:, 3:6]).max(axis=0)
+    assert xs[:, 0].min() > -0.5 and xs[:, 1].max() < 0.5 and xs[:, 2].min() > 1.5  # little overshoot
+    assert err[-1] < 1e-3
+    assert time_to_formation(T * np.arange(err.size), err) is not None
+    # Without X_tr the same start reaches ~8 m/s and overshoots by metres: what the bound prevents.
+    free, _ = _far_start_loop(FollowerMpcConfig(v_xy_max_m_s=math.inf, v_z_max_m_s=math.inf), start)
+    assert np.abs(free[:, 3]).max() > 2.0 * V_XY and free[:, 0].min() < -2.0
+
+
+def test_speed_bounds_are_validated() -> None:
+    for bad in (0.0, -1.0, math.nan, True, "3"):
+        for name in ("v_xy_max_m_s", "v_z_max_m_s"):
+            with pytest.raises(ValueError, match=name):
+                FollowerMpcConfig(**{name: bad})
+    assert FollowerMpcConfig(v_xy_max_m_s=math.inf).v_xy_max_m_s == math.inf  # inf drops the bound
+
+
 # --- neighbour predictions, eq. (16)-(17) ---------------------------------------------------
 X_J = np.array([1.0, 2.0, 3.0, 0.5, -0.5, 0.1])
 PLAN_J = np.array([[0.1 * h, -0.05 * h, 0.2 - 0.03 * h] for h in range(10)])
