@@ -3,7 +3,8 @@
 Threads, and why: Zenoh delivers telemetry on its own threads, and those callbacks only
 store (the bus keeps the latest message per sysid; ours stamps its wall-clock arrival).
 One render thread wakes at ``rate_hz``, takes a snapshot and draws it inside
-``server.atomic()`` (one batch of websocket messages per frame). Viser runs GUI callbacks on
+``server.atomic()`` (one batch of websocket messages per frame), moving every tab's camera
+after the swarm when "Follow swarm" is ticked (``web.camera``). Viser runs GUI callbacks on
 its thread pool, where commands are sent and their replies awaited. So a slow or stalled
 browser delays only the render thread, never a Zenoh callback and never a controller,
 which lives in another process and publishes whatever the viewer does.
@@ -21,9 +22,12 @@ from dataclasses import dataclass
 import viser
 
 from gcs.links.bus_config import BusConfig
-from gcs.links.codec import Telemetry
+import numpy as np
+
+from gcs.links.codec import InfoPattern, StateFull, Telemetry
 from gcs.links.keys import Role
 from gcs.links.zenoh_bus import ZenohBus
+from web.camera import FollowCamera
 from web.panel import ControlPanel
 from web.scene import SwarmScene
 
@@ -85,6 +89,7 @@ class Viewer:
         self._t0 = 0.0
         self.scene: SwarmScene | None = None
         self.panel: ControlPanel | None = None
+        self.camera: FollowCamera | None = None
 
     # ------------------------------------------------------------ lifecycle
     def start(self) -> str:
@@ -94,12 +99,14 @@ class Viewer:
         self._bus = ZenohBus(self.bus_config, node_id=VIEWER_NODE_ID).open()
         try:
             self._bus.subscribe_telemetry(self._on_telemetry)
+            self._bus.subscribe_states(None)  # only to learn the info pattern being flown
             self._bus.watch_alive()
             self._server = viser.ViserServer(host=self.host, port=self._port,
                                              label="mavswarm", verbose=False)
             self.panel = ControlPanel(self._server, self._bus, command_timeout_s=self._timeout_s)
             self.scene = SwarmScene(self._server, trail_points=self._trail_points,
                                     on_slot_dropped=self.panel.send_offset)
+            self.camera = FollowCamera(self._server)
         except BaseException:
             self.stop()
             raise
@@ -148,12 +155,22 @@ class Viewer:
         self._rx_wall_s[msg.sysid] = time.monotonic()
         self._rx_count += 1
 
+    def info_flown(self) -> InfoPattern | None:
+        """The pattern of the newest state message on the bus (P2 agents publish STATE_FULL,
+        P3 agents STATE_LIMITED); None when no agent has published one yet. An agent's
+        entry is forgotten when its liveliness token goes (``watch_alive``)."""
+        states = self._bus.latest_states()
+        if not states:
+            return None
+        newest = max(states.values(), key=lambda m: m.t_sim_s)
+        return InfoPattern.FULL if isinstance(newest, StateFull) else InfoPattern.LIMITED
+
     def _render_loop(self) -> None:
         period = 1.0 / self.rate_hz
         slow_every = max(1, round(self.rate_hz / 5.0))  # trails, labels, plot samples: 5 Hz
         panel_every = max(1, round(self.rate_hz / 2.0))  # table and plots: 2 Hz
         last_seq: dict[int, int] = {}
-        next_t = time.monotonic()
+        next_t = last_t = time.monotonic()
         k = 0
         while not self._stop.is_set():
             try:
@@ -162,13 +179,19 @@ class Viewer:
                 last_seq = {s: m.seq for s, m in telem.items()}
                 slow = k % slow_every == 0
                 self.scene.drag_enabled = bool(self.panel.drag.value)
+                self.camera.enabled = bool(self.panel.follow.value)
+                now = time.monotonic()
+                dt, last_t = now - last_t, now
                 with self._server.atomic():
                     self.scene.update(telem, slow=slow)
+                    if telem:
+                        self.camera.update(np.array([m.p_enu_m for m in telem.values()]), dt)
                     if slow:
                         self.panel.observe(telem)
                     if k % panel_every == 0:
                         alive = any(r is Role.SERVICE for r, _ in self._bus.alive())
                         self.panel.refresh(telem, dict(self._rx_wall_s), alive, time.monotonic())
+                        self.panel.observe_info(self.info_flown())
                 self._frames += 1
                 self._fresh += fresh
             except Exception:  # keep drawing: one bad frame must not end the viewer

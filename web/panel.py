@@ -24,14 +24,22 @@ from gcs.links.command_codec import Command, ReplyStatus
 from gcs.links.keys import Role
 from gcs.links.zenoh_bus import CommandTimeout, ZenohBus
 
-__all__ = ["ControlPanel", "ROTOR_LIMIT_RAD_S", "INFO_CHOICES"]
+__all__ = ["ControlPanel", "ROTOR_LIMIT_RAD_S", "INFO_CHOICES", "INFO_UNKNOWN", "info_label"]
 
 log = logging.getLogger(__name__)
 
 ROTOR_LIMIT_RAD_S = 600.0  # Table 1's Omega_max (vehicles.params.PAPER_QUAD)
 INFO_CHOICES = {"P2 full": InfoPattern.FULL, "P3 limited": InfoPattern.LIMITED}
+# Shown until the swarm tells: the agents' state messages carry the pattern they fly (their
+# kind, STATE_FULL or STATE_LIMITED, docs/zenoh.md); before the first run step nothing does.
+INFO_UNKNOWN = "unknown (service default)"
 _PALETTE = ("#e6462f", "#3278e6", "#2fb35a", "#9b59b6", "#f39c12", "#16a085", "#d35400",
             "#2c3e50", "#c0392b", "#7f8c8d")
+
+
+def info_label(info: InfoPattern | None) -> str:
+    """The dropdown entry for ``info`` (None: not known yet)."""
+    return next((k for k, v in INFO_CHOICES.items() if v is info), INFO_UNKNOWN)
 
 
 def _colour(i: int) -> str:
@@ -83,20 +91,32 @@ class ControlPanel:
         gui.configure_theme(control_width="large")
         self._summary = gui.add_markdown("**Service:** waiting for telemetry")
         self._reply_md = gui.add_markdown("Last reply: none yet")
+        self._info_seen: InfoPattern | None = None
+        self._state_md = gui.add_markdown(self._state_text())
+        with gui.add_folder("View"):
+            self.follow = gui.add_checkbox("Follow swarm", initial_value=True,
+                                           hint="keep every tab's camera on the swarm's centroid; "
+                                                "orbit and zoom stay yours")
         with gui.add_folder("Commands"):
             self._button("Arm all", Command.arm_all)
             self._alt = gui.add_number("Take-off altitude (m)", initial_value=2.0, min=0.1, max=100.0, step=0.1)
             self._button("Take off", lambda: Command.takeoff(float(self._alt.value)))
-            self._scenario = gui.add_text("Scenario", initial_value="line")
-            self._button("Set scenario", lambda: Command.set_scenario(self._scenario.value.strip()))
+            # The service publishes no scenario name: the box starts empty rather than show
+            # a guess (mavswarm demo/formation --scenario decides; SET_SCENARIO asks for one).
+            self._scenario = gui.add_text("Scenario", initial_value="",
+                                          hint="the service does not publish its scenario; type "
+                                               "a name (line, spiral) to request one")
+            self._button("Set scenario", self._scenario_command)
             self._button("Start scenario", Command.start)
             self._button("Pause (hold)", Command.hold)
             self._button("Resume", Command.resume)
             self._button("Land all", Command.land)
             self._button("Disarm", Command.disarm)
-            self._info = gui.add_dropdown("Info pattern", tuple(INFO_CHOICES), initial_value="P3 limited")
-            self._info.on_update(lambda ev: self._send(
-                lambda: Command.set_info_pattern(INFO_CHOICES[self._info.value]), ev.client))
+            self._info = gui.add_dropdown("Info pattern", (INFO_UNKNOWN, *INFO_CHOICES),
+                                          initial_value=INFO_UNKNOWN,
+                                          hint="what the agents' state messages show; choosing "
+                                               "sends SET_INFO_PATTERN")
+            self._info.on_update(self._on_info_chosen)
             self._speedup = gui.add_number("Speed-up", initial_value=1.0, min=0.01, max=1000.0, step=0.1)
             self._button("Apply speed-up", lambda: Command.set_speedup(float(self._speedup.value)))
         with gui.add_folder("Formation"):
@@ -117,6 +137,37 @@ class ControlPanel:
         b = self._server.gui.add_button(label)
         b.on_click(lambda ev: self._send(make, ev.client))
         return b
+
+    def _scenario_command(self) -> Command:
+        name = self._scenario.value.strip()
+        if not name:
+            raise ValueError("type a scenario name first (e.g. line or spiral)")
+        return Command.set_scenario(name)
+
+    def _on_info_chosen(self, ev) -> None:
+        if ev.client is None:  # set by observe_info (the server), not chosen in a tab
+            return
+        choice = self._info.value
+        if choice not in INFO_CHOICES:  # "unknown" is not a pattern: show what is known
+            self._info.value = info_label(self._info_seen)
+            return
+        if not self._send(lambda: Command.set_info_pattern(INFO_CHOICES[choice]), ev.client):
+            self._info.value = info_label(self._info_seen)  # refused or unanswered: undo
+
+    def observe_info(self, info: InfoPattern | None) -> None:
+        """The pattern the agents' state messages show (None: no state messages). The
+        dropdown follows a change of it; a tab's own choice stands until the next change."""
+        if info is self._info_seen:
+            return
+        self._info_seen = info
+        self._info.value = info_label(info)
+        self._state_md.content = self._state_text()
+
+    def _state_text(self) -> str:
+        flown = ("unknown: no state messages yet (the service's default until a run step)"
+                 if self._info_seen is None else
+                 f"{info_label(self._info_seen)} (from the agents' state messages)")
+        return f"**Info pattern flown:** {flown}  \n**Scenario:** not published by the service"
 
     def _offset_command(self) -> Command:
         sel = self._follower.value
@@ -145,23 +196,25 @@ class ControlPanel:
             n.value = float(v)
         self._send(lambda: Command.set_offset(sysid, offset_enu_m), client)
 
-    def _send(self, make: Callable[[], Command], client) -> None:
-        """Build, send, and report. Runs on Viser's thread pool, never on a Zenoh thread."""
+    def _send(self, make: Callable[[], Command], client) -> bool:
+        """Build, send, and report; True if the service accepted. Runs on Viser's thread
+        pool, never on a Zenoh thread."""
         try:
             cmd = make()
         except ValueError as e:  # a bad value typed in the panel: never sent
             self._report(None, "Not sent", str(e), client, ok=False)
-            return
+            return False
         name = cmd.code.name
         try:
             reply = self._bus.send_command(cmd, timeout_s=self._timeout_s)
         except CommandTimeout:
             self._report(cmd, f"{name}: no answer", "no formation service answered "
                          f"within {self._timeout_s:g} s", client, ok=False)
-            return
+            return False
         ok = reply.status is ReplyStatus.ACCEPTED
         self._report(cmd, f"{name} {'accepted' if ok else 'refused'}", reply.message or "",
                      client, ok=ok)
+        return ok
 
     def _report(self, cmd: Command | None, title: str, body: str, client, *, ok: bool) -> None:
         (log.info if ok else log.warning)("%s: %s", title, body)

@@ -185,3 +185,43 @@ def test_tabs_share_state(viewer_url, browser, swarm):
     second.get_by_text("ARM_ALL accepted").first.wait_for()
     poll_until(lambda: second.locator("td", has_text="yes").count() >= 3, DEADLINE_S)
     assert second.locator("td", has_text="yes").count() >= 3
+
+
+def test_camera_follows_the_swarm_until_unticked(swarm, browser):
+    """An in-process viewer (to read the tab's camera on the server side): the camera's
+    look-at point goes to the fixture swarm's centroid, at a distance that fits the swarm."""
+    import numpy as np
+
+    from web.app import Viewer
+    from web.camera import fit_distance_m
+
+    viewer = Viewer(BusConfig(swarm="webtest", connect=(swarm.endpoint,)), port=free_tcp_port())
+    viewer.start()
+    try:
+        page = open_page(browser, viewer.url)
+
+        def positions():
+            return np.array([m.p_enu_m for m in viewer._bus.latest_telemetry().values()])
+
+        def camera():
+            clients = list(viewer._server.get_clients().values())
+            return clients[0].camera if clients else None
+
+        def near_centroid():
+            cam = camera()
+            return cam is not None and np.linalg.norm(cam.look_at - positions().mean(0)) < 0.2
+
+        assert poll_until(near_centroid, DEADLINE_S), \
+            f"look_at {camera() and camera().look_at} never reached {positions().mean(0)}"
+        cam = camera()
+        dist = np.linalg.norm(cam.position - cam.look_at)
+        assert dist == pytest.approx(fit_distance_m(positions(), cam.fov), rel=0.1)
+        page.get_by_label("Follow swarm", exact=True).uncheck()
+        assert poll_until(lambda: not viewer.camera.enabled, DEADLINE_S)
+        before = np.array(cam.look_at)
+        page.get_by_role("button", name="Arm all").click()
+        page.get_by_role("button", name="Start scenario").click()
+        assert poll_until(lambda: swarm.phase > 0.5, DEADLINE_S)  # the swarm moved ~1.5 m
+        assert np.linalg.norm(camera().look_at - before) < 0.05  # and the camera stayed
+    finally:
+        viewer.stop()
