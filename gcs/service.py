@@ -67,7 +67,7 @@ from gcs.links.mavlink_link import LinkConfig, LinkError, MavlinkLink
 from gcs.links.mavlink_telemetry import FlightMode, LandedState
 from gcs.links.tlog import RecordingLink, TlogWriter
 from gcs.links.zenoh_bus import ZenohBus
-from gcs.metrics import compute_metrics, summary_ms, write_metrics
+from gcs.metrics import compute_metrics, summary_ms, time_to_converge, write_metrics
 from gcs.runlog import RunLogWriter, make_row, read_run_log
 from gcs.service_setpoints import SetpointStream
 from gcs.service_commands import Action, ActionKind, CommandContext, Phase, decide
@@ -142,6 +142,8 @@ class FormationService:
         self.phase = Phase.IDLE
         self.latency_s: list[float] = []  # sample stamp -> setpoint at the vehicle, sim s
         self.offset_s: list[float] = []  # setpoint at the vehicle - t_k (the grid), sim s
+        self.step_late_s: list[float] = []  # per step: the latest setpoint's arrival past t_k (>= 0), sim s
+        self._step_offsets: list[float] = []
         self.stale_events: list[tuple[float, int, int]] = []  # (t_sim, follower, neighbour)
         self.held_followers: set[int] = set()
         self.reengaged = 0
@@ -346,12 +348,44 @@ class FormationService:
             self._step(t_k, self._k_ref * self.T)
         finally:
             self._pre_step = False
-        for s in sorted(self.links, key=lambda s: s != self.leader_id):  # the leader first
-            self.links[s].set_mode(FlightMode.OFFBOARD)
-        t_sw = self.links[min(self.links, key=lambda s: s != self.leader_id)].telemetry().t_sim_s
+        switched = self._switch_all(FlightMode.OFFBOARD)
+        first = self.leader_id if self.leader_id in switched else min(switched)
+        t_sw = switched[first]
         self._k_ref += 1
         self._t_next = max(t_sw, t_k) + self.T
-        log.info("OFFBOARD at t_sim = %.3f s (step %d solved at %.3f s)", t_sw, self._k_ref - 1, t_k)
+        log.info("OFFBOARD at t_sim = %.3f s (step %d solved at %.3f s; switches %s)", t_sw, self._k_ref - 1, t_k,
+                 {s: round(1e3 * (t - t_sw), 1) for s, t in switched.items()})
+
+    def _switch_all(self, mode: FlightMode) -> dict[int, float]:
+        """Switch every hosted vehicle at once (one thread per link: offline they all switch
+        at t = 0, one after the other would stagger them by a round trip each) and return
+        each one's estimated sim time of the switch: the midpoint, on the vehicle's TIMESYNC
+        clock, of sending the command and receiving its ACK. The step grid starts there: the
+        latest telemetry stamp before the switch is up to a stream period plus a round trip
+        early, which shortened u_0's action before the first sample by ~10 % (less pitch at
+        t = T in Example One's take-off, a different take-off after)."""
+        out: dict[int, float] = {}
+        errors: list[Exception] = []
+
+        def one(s: int) -> None:
+            link = self.links[s]
+            try:
+                before = link.sim_time_now_estimate()
+                link.set_mode(mode)
+                after = link.sim_time_now_estimate()
+                snap = link.telemetry()
+                out[s] = 0.5 * (before + after) if before is not None and after is not None else snap.t_sim_s
+            except Exception as e:  # raised below on this thread, as a serial switch would
+                errors.append(e)
+
+        threads = [threading.Thread(target=one, args=(s,), name=f"switch-{s}") for s in self.links]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        if errors:
+            raise errors[0]
+        return out
 
     # ------------------------------------------------------------ one control step
     def _latency_hat(self, sysid: int | None = None, t_sample_s: float | None = None) -> float:
@@ -372,11 +406,23 @@ class FormationService:
                 hat = max(hat, now - t_sample_s + solve * link.sim_rate)
         return min(max(0.0, hat), self.T)
 
+    def _expected_lead_s(self) -> float:
+        if self.latency_s:
+            return float(np.median(self.latency_s[-20:]))
+        # Not the pre-step's solve time: that cold solve takes tens of ms, a warm one ~1 ms;
+        # sampling 57 ms early at step 1 cut u_0's pulse short (measured, Example One).
+        rtts = [l.rtt_s * l.sim_rate for l in self.links.values() if l.rtt_s is not None]
+        return 0.5 * max(rtts) if rtts else 0.0
+
     def _step(self, t_k: float, t_ref: float) -> None:
-        # Sample early by the expected latency, so the setpoint acts from about t_k (as offline).
-        lead = 0.0 if self._pre_step or not self.config.compensate_latency or not self.latency_s else \
-            min(float(np.median(self.latency_s[-20:])), 0.5 * self.T)
-        t_wait = t_k - lead - (0.5 * _TELEMETRY_PERIOD_S if lead > 0.0 else 0.0)
+        self._step_offsets = []
+        # Sample early by the expected latency, so the setpoint acts from about t_k (as offline);
+        # the half stream period centres the sample's stamp (on the vehicle's 20 ms grid) on
+        # t_k - lead instead of always after it. Before any latency is measured (step 1) the
+        # lead is the link's half round trip.
+        lead = 0.0 if self._pre_step or not self.config.compensate_latency else \
+            min(self._expected_lead_s(), 0.5 * self.T)
+        t_wait = t_k - lead - (0.0 if self._pre_step else 0.5 * _TELEMETRY_PERIOD_S)
         snaps = {s: link.wait_telemetry_after(t_wait - 1e-6, 5.0 + 5.0 * self.T) for s, link in self.links.items()}
         views = {s: view_of(sn, self.config.model) for s, sn in snaps.items()}
         for j, m in self.bus.latest_states().items():  # kept here too: a vanished agent's data ages
@@ -420,8 +466,11 @@ class FormationService:
             published[self.leader_id] = (ls_pub, ("leader", ls.p_ref_enu_m, ls.euler_ref_rad, err,
                                                   angle_error_rad(lead_view.euler_rad, ls.euler_ref_rad),
                                                   ls.solve_s, ls.result.status.name, ls.result.fallback))
+        # A follower-only process knows the leader from its t_{k-1} message: moved to t_k along
+        # its plan, or the logged formation error would carry the leader's motion over one T.
         p_lead = lead_view.p_enu_m if lead_view is not None else \
-            (heard[self.leader_id].x_tr[:3] if self.leader_id in heard else np.full(3, math.nan))
+            (advance_neighbour(heard[self.leader_id], t_k - heard[self.leader_id].t_s).x_tr[:3]
+             if self.leader_id in heard else np.full(3, math.nan))
         for i, agent in self.followers.items():
             if i in self.held_followers or not self._fresh_enough(i, agent, heard, t_k):
                 continue
@@ -452,6 +501,8 @@ class FormationService:
                                          row[1], row[2], row[3], row[4], row[5], math.nan, row[6], row[7], nbytes))
         if self._out is not None:
             self._out.flush_step()
+        if self._step_offsets:
+            self.step_late_s.append(max(0.0, max(self._step_offsets)))
         self._steps += 1
 
     def _reengage(self, snaps, published) -> None:
@@ -484,6 +535,7 @@ class FormationService:
         lat = max(0.0, at_vehicle - t_sample_s)
         self.latency_s.append(lat)
         self.offset_s.append(at_vehicle - t_k)
+        self._step_offsets.append(at_vehicle - t_k)
         if self._lat_file is not None:
             self._lat_file.write(f"{t_k!r},{sysid},{1e3 * lat!r},{1e3 * (at_vehicle - t_k)!r}\n")
 
@@ -563,18 +615,34 @@ class FormationService:
     def _write_metrics(self) -> None:
         c = self.config
         rlog = read_run_log(Path(c.log_dir) / f"run{self._suffix}.csv")
-        if self.leader_id not in rlog.vehicles:
-            return
         lat = np.array(self.latency_s) * 1e3
-        metrics = compute_metrics(
-            rlog, scenario=c.scenario_name, info=self.info.value, duration_s=c.duration_s,
-            omega_limits_rad_s=(c.params.omega_min_rad_s, c.params.omega_max_rad_s),
-            extra={"live": True, "control_steps": self._steps, "latency_ms": summary_ms(lat),
-                   "setpoint_offset_from_t_k_ms": summary_ms(np.abs(np.array(self.offset_s)) * 1e3),
-                   "stale_events": len(self.stale_events), "offboard_reentries": self.reengaged,
-                   "setpoint_keepalives": self.setpoints.resent, "held_followers": sorted(self.held_followers),
-                   "latency_compensation": c.compensate_latency})
+        late = np.array(self.step_late_s) * 1e3
+        extra = {"live": True, "control_steps": self._steps, "latency_ms": summary_ms(lat),
+                 "setpoint_offset_from_t_k_ms": summary_ms(np.abs(np.array(self.offset_s)) * 1e3),
+                 # per step, how long after t_k its last setpoint reached its vehicle (0 = on time)
+                 "control_step_late_ms": summary_ms(late),
+                 "control_steps_late_fraction": {
+                     f"over_{f:g}T": float(np.mean(late > f * self.T * 1e3)) if len(late) else None
+                     for f in (0.1, 0.5, 1.0)},
+                 "stale_events": len(self.stale_events), "offboard_reentries": self.reengaged,
+                 "setpoint_keepalives": self.setpoints.resent, "held_followers": sorted(self.held_followers),
+                 "latency_compensation": c.compensate_latency}
+        if self.leader_id in rlog.vehicles:
+            metrics = compute_metrics(
+                rlog, scenario=c.scenario_name, info=self.info.value, duration_s=c.duration_s,
+                omega_limits_rad_s=(c.params.omega_min_rad_s, c.params.omega_max_rad_s), extra=extra)
+        else:  # a follower-only process of a spread swarm: its followers' part of DESIGN.md 7
+            metrics = {"scenario": c.scenario_name, "info": self.info.value, "duration_s": c.duration_s,
+                       "leader": None, "followers": [follower_metrics(s, rlog.vehicles[s])
+                                                     for s in sorted(rlog.vehicles)], **extra}
         write_metrics(Path(c.log_dir) / f"metrics{self._suffix}.json", metrics)
+
+
+def follower_metrics(sysid: int, cols: Mapping[str, np.ndarray]) -> dict:
+    """One follower's DESIGN.md 7 entry from its run-log columns (no leader in this log)."""
+    return {"sysid": sysid, "time_to_formation_s": time_to_converge(cols["t_s"], cols["error_m"]),
+            "formation_error_final_m": float(cols["error_m"][-1]),
+            "upper_solve_ms": summary_ms(cols["solve_ms"])}
 
 
 def j_all_known(agent: FollowerAgent, heard: Mapping[int, NeighbourData]) -> bool:

@@ -1,0 +1,128 @@
+"""The largest swarm the formation service flies in real time on this machine.
+
+For each N (vehicles, ``--ns``, default 3 6 11 16 21) this runs, as a user would::
+
+    mavswarm demo --headless --scenario spiral --followers N-1 --speedup 1 --duration 20 --log-dir DIR
+
+(N vehicle processes + the one service process) and reads ``DIR/metrics.json``:
+
+- ``control_step_late_ms``: per control step, how long after its due time t_k the step's
+  last setpoint reached its vehicle (0 when on time; the service samples early by the
+  measured latency so that this is ~0); median / p95 / max;
+- ``control_steps_late_fraction``: the fraction of steps later than 0.1 T, 0.5 T and T;
+- ``latency_ms``: sample -> setpoint at the vehicle (median / p95);
+- the leader's final tracking error and the worst follower's final formation error and
+  time to formation (null = not formed within the run).
+
+"Real time" here: p95 of the step lateness below 0.1 T (30 ms), no step later than T, and
+every follower formed. Stepping stops after the first N that is not (``--keep-going`` not).
+The machine may be shared: the load average is printed with every row.
+
+    .venv/bin/python bench/service_capacity.py [--ns 3 6 11] [--duration 20] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from sitl.launcher import free_base_port
+
+REPO = Path(__file__).resolve().parents[1]
+T_S = 0.3
+
+
+def run_one(n: int, duration_s: float, scenario: str, info: str, out: Path) -> dict:
+    """One demo run with N vehicles; its figures (a dict, JSON-ready)."""
+    log_dir = out / f"n{n}"
+    cmd = [sys.executable, "-m", "mavswarm", "demo", "--headless", f"--scenario={scenario}",
+           f"--followers={n - 1}", f"--info={info}", "--speedup=1", f"--duration={duration_s}",
+           f"--base-port={free_base_port(n)}", f"--log-dir={log_dir}", "--log-level=WARNING"]
+    load0 = os.getloadavg()[0]
+    t0 = time.monotonic()
+    with open(out / f"n{n}.log", "wb") as f:
+        p = subprocess.Popen(cmd, cwd=REPO, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        try:
+            rc = p.wait(duration_s * 4 + 120 + 3 * n)
+        except subprocess.TimeoutExpired:
+            p.terminate()
+            rc = p.wait(60)
+    row: dict = {"vehicles": n, "rc": rc, "wall_s": round(time.monotonic() - t0, 1),
+                 "load_before": round(load0, 2), "load_after": round(os.getloadavg()[0], 2), "cmd": " ".join(cmd)}
+    try:
+        m = json.loads((log_dir / "metrics.json").read_text())
+    except (OSError, ValueError) as e:
+        row["error"] = f"no metrics.json: {e}"
+        return row
+    fol = m["followers"]
+    ttf = [f["time_to_formation_s"] for f in fol]
+    row.update({
+        "control_step_late_ms": m.get("control_step_late_ms"),
+        "control_steps_late_fraction": m.get("control_steps_late_fraction"),
+        "latency_ms": m.get("latency_ms"),
+        "leader_error_final_m": m["leader"]["tracking_error_final_m"],
+        "leader_time_to_track_s": m["leader"]["time_to_track_s"],
+        "worst_formation_error_final_m": max(f["formation_error_final_m"] for f in fol),
+        "followers_formed": sum(t is not None for t in ttf), "followers": len(fol),
+        "worst_time_to_formation_s": None if None in ttf else max(ttf),
+        "offboard_reentries": m.get("offboard_reentries"), "stale_events": m.get("stale_events"),
+    })
+    late = row["control_step_late_ms"] or {}
+    frac = row["control_steps_late_fraction"] or {}
+    row["real_time"] = bool(rc == 0 and late.get("p95") is not None and late["p95"] < 0.1 * T_S * 1e3
+                            and not frac.get("over_1T") and row["followers_formed"] == row["followers"])
+    return row
+
+
+def _fmt(v, nd=1):
+    return "-" if v is None else f"{v:.{nd}f}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--ns", type=int, nargs="+", default=[3, 6, 11, 16, 21], help="vehicle counts to try")
+    ap.add_argument("--duration", type=float, default=20.0, help="simulated seconds per run")
+    ap.add_argument("--scenario", default="spiral")
+    ap.add_argument("--info", default="full", choices=["full", "limited"])
+    ap.add_argument("--keep-going", action="store_true", help="do not stop after the first N that fails")
+    ap.add_argument("--out", type=Path, default=None, help="keep the run logs here (default: a temp dir)")
+    ap.add_argument("--json", type=Path, default=None, help="write all rows to this file")
+    args = ap.parse_args(argv)
+    if any(n < 2 for n in args.ns):
+        raise SystemExit("every N needs a leader and at least one follower (N >= 2)")
+    out = args.out or Path(tempfile.mkdtemp(prefix="service-capacity-"))
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    print(f"logs in {out}; T = {T_S} s; 2 x {os.cpu_count()} cpus, load {os.getloadavg()[0]:.2f}", flush=True)
+    print(" N  rc  late med/p95/max ms  >0.1T  >T   lat med/p95 ms  lead err  worst err  formed  worst ttf  load")
+    for n in args.ns:
+        r = run_one(n, args.duration, args.scenario, args.info, out)
+        rows.append(r)
+        if "error" in r:
+            print(f"{n:2d}  {r['rc']}  {r['error']}", flush=True)
+        else:
+            late, lat, fr = r["control_step_late_ms"] or {}, r["latency_ms"] or {}, r["control_steps_late_fraction"] or {}
+            print(f"{n:2d}  {r['rc']:2d}  {_fmt(late.get('median'))}/{_fmt(late.get('p95'))}/{_fmt(late.get('max'))}"
+                  f"  {_fmt(fr.get('over_0.1T'), 3)}  {_fmt(fr.get('over_1T'), 3)}"
+                  f"  {_fmt(lat.get('median'))}/{_fmt(lat.get('p95'))}"
+                  f"  {r['leader_error_final_m']:.3f}  {r['worst_formation_error_final_m']:.3f}"
+                  f"  {r['followers_formed']}/{r['followers']}  {_fmt(r['worst_time_to_formation_s'])}"
+                  f"  {r['load_before']}->{r['load_after']}  {'real time' if r['real_time'] else 'NOT real time'}",
+                  flush=True)
+        if not r.get("real_time") and not args.keep_going:
+            break
+    ok = [r["vehicles"] for r in rows if r.get("real_time")]
+    print(f"largest N in real time: {max(ok) if ok else None}")
+    if args.json:
+        args.json.write_text(json.dumps({"rows": rows, "largest_real_time": max(ok) if ok else None}, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
