@@ -274,3 +274,35 @@ def test_demo_viewer_connects_where_the_service_listens(tmp_path):
         demo.stop(signal.SIGINT, grace_s=60)
         psutil.wait_procs(children, timeout=10)
         kill_tree(children)
+
+
+def test_spread_swarm_one_process_per_agent_reaches_formation(tmp_path):
+    """1 leader + 3 followers (V with follower-follower edges), each agent its own
+    ``mavswarm formation --agent S`` process on Zenoh: every follower ends near its slot,
+    and each process leaves its own run-<S>.csv and metrics-<S>.json."""
+    sc = builtin_scenario("line").with_followers(3)
+    base, z1 = free_base_port(len(sc.starts)), free_tcp_port()
+    common = ["--scenario=line", "--followers=3", "--duration=15", "--speedup=1", f"--base-port={base}",
+              "--log-level=WARNING"]
+    agents: dict[int, Proc] = {}
+    with Swarm(SwarmConfig(starts=sc.starts, base_port=base, speedup=1.0, log_dir=tmp_path / "v")) as swarm:
+        swarm.wait_ready(60)
+        try:
+            for s in sc.formation.followers:  # before the leader: they wait for it on the bus
+                agents[s] = Proc(["formation", f"--agent={s}", f"--zenoh-listen=tcp/127.0.0.1:{free_tcp_port()}",
+                                  f"--zenoh-connect=tcp/127.0.0.1:{z1}", f"--log-dir={tmp_path / str(s)}", *common],
+                                 tmp_path / f"agent-{s}.log")
+            agents[1] = Proc(["formation", "--agent=1", f"--zenoh-listen=tcp/127.0.0.1:{z1}",
+                              f"--log-dir={tmp_path / '1'}", *common], tmp_path / "agent-1.log")
+            for a in agents.values():
+                a.p.wait(180)
+        finally:
+            codes = {s: a.stop() for s, a in agents.items()}
+    assert all(c == 0 for c in codes.values()), {s: (c, agents[s].text()) for s, c in codes.items()}
+    lead = json.loads((tmp_path / "1" / "metrics-1.json").read_text())
+    assert lead["leader"]["tracking_error_final_m"] < 0.3, lead["leader"]
+    for s in sc.formation.followers:
+        m = json.loads((tmp_path / str(s) / f"metrics-{s}.json").read_text())
+        assert m["leader"] is None and [f["sysid"] for f in m["followers"]] == [s]
+        assert m["followers"][0]["formation_error_final_m"] < 0.5, (s, m["followers"][0])
+        assert m["control_steps"] >= 30 and m["held_followers"] == [], m
