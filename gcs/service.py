@@ -395,8 +395,13 @@ class FormationService:
         covered too. Capped at T: a burst of lag is not a model."""
         if not self.config.compensate_latency or self._pre_step:  # pre-step: applied at the switch
             return 0.0
-        if sysid is not None and self.links[sysid].telemetry().landed_state is LandedState.ON_GROUND:
-            return 0.0  # the models know no ground: a prediction would sink into it
+        snap = self.links[sysid].telemetry() if sysid is not None else None
+        if snap is not None and snap.landed_state is LandedState.ON_GROUND and snap.p_enu_m[2] < 0.01 \
+                and float(np.linalg.norm(snap.v_enu_m_s)) < 0.05:
+            return 0.0  # at rest on the ground: the models know no ground, a prediction would sink into it
+        # (not the land detector alone: at step 1 of Example One the leader is 3 cm up, pitching
+        # at ~2 rad/s, still "on ground"; P1 on its unpredicted, 10-20 ms old state commanded
+        # 104 rad/s on one rotor where offline commands 499, and the leader fell back)
         hat = float(np.median(self.latency_s[-20:])) if self.latency_s else 0.0
         if sysid is not None and t_sample_s is not None:
             link = self.links[sysid]
