@@ -41,14 +41,17 @@ Design choices (where the paper is open):
   far from its target (a long chain of a 10-follower V) speeds up to ~18 m/s, cannot see within
   the horizon that it must brake (~8 s), overshoots by tens of metres, saturates the other way
   and stays in a +-80 m limit cycle. The defaults keep the stop inside about half the horizon:
-  horizontally 3.5 m/s stops at 2.14 m/s^2 in 1.6 s (3 s horizon: 6.4 m/s would use it all);
-  vertically the weak direction is braking a descent with u_z <= 0.8 m/s^2, and 1.5 m/s
-  stops in 1.9 s (a climb brakes at 4 m/s^2). Both sit above what the paper's examples fly
-  (leaders at 0.35 and 0.63 m/s) so the formation can still catch up. Set ``math.inf`` to
-  drop a bound. Like z, the bound is relaxed to what is reachable: if the measured speed
-  already exceeds it, v_h's bound is widened to the velocity reached by braking with the full
-  box from v_0 (plus 1 mm/s), so the QP never becomes infeasible and the plan brakes; the z
-  reachability above is computed with the capped upward speed, so both hold together.
+  horizontally 3 m/s stops at 2.14 m/s^2 in 1.4 s over 2.1 m (6.4 m/s would need the whole
+  3 s); vertically the weak direction is braking a descent with u_z <= 0.8 m/s^2, and 1.5 m/s
+  stops in 1.9 s (a climb brakes at 4 m/s^2). Both sit well above the references' speeds
+  (0.35 m/s line, 0.63 m/s spiral and figure eight), so a follower can still catch up.
+  Measured with ``mavswarm simulate`` (line/spiral x full/limited and the 10-follower V):
+  2.5-5 m/s all remove the limit cycle; with fewer overshoots no Example One/Two follower
+  forms later and most form earlier (2.5-3 m/s the most); v_z in 1.0..inf changes little.
+  Set ``math.inf`` to drop a bound. Like z, the bound is relaxed to what is reachable: if the
+  measured speed already exceeds it, v_h's bound is widened to the velocity reached by braking
+  with the full box from v_0 (plus 1 mm/s), so the QP never becomes infeasible and the plan
+  brakes; the z reachability above is computed with the capped upward speed, so both hold.
 * P3's default prediction is ZERO_INPUT (the paper's equation). On Example One the two
   variants are within a sample or two of each other, but on a graph with mutual
   follower-follower edges (``v_formation`` with cross links) CONSTANT_INPUT makes the pairs
@@ -198,7 +201,7 @@ class FollowerMpcConfig:
     prediction: NeighbourPrediction = NeighbourPrediction.ZERO_INPUT  # P3 only; see the module doc
     discretisation: Discretisation = Discretisation.ZERO_ORDER_HOLD
     z_min_m: float = 0.0
-    v_xy_max_m_s: float = 3.5  # X_tr: |v_x|, |v_y| bound on the predictions (see the module doc)
+    v_xy_max_m_s: float = 3.0  # X_tr: |v_x|, |v_y| bound on the predictions (see the module doc)
     v_z_max_m_s: float = 1.5  # X_tr: |v_z| bound
     warm_start: bool = True
     eps_abs: float = 1e-5
