@@ -49,7 +49,7 @@ def demo():
          "--duration", "300", "--swarm", "webdemo", "--base-port", str(free_base_port(N_VEHICLES))],
         cwd=REPO, stdout=subprocess.PIPE, stderr=err, text=True)
     try:
-        m = _read_until(proc, r"zenoh (tcp/127\.0\.0\.1:\d+)", 120.0)
+        m = _read_until(proc, r"zenoh (?:listen )?(tcp/127\.0\.0\.1:\d+)", 120.0)
         if m is None:
             err.seek(0)
             pytest.fail(f"demo printed no zenoh endpoint; stderr:\n{err.read()[-3000:]}")
@@ -79,6 +79,11 @@ def test_viewer_shows_the_demo_and_its_refusals(demo_viewer_url, browser):  # no
     page.goto(demo_viewer_url)
     page.get_by_text(f"{N_VEHICLES} (1 leader, {N_VEHICLES - 1} followers)").wait_for()
     page.get_by_text("Service: alive").wait_for()
+    # the demo flies P2 (its --info default): the panel shows what the state messages carry
+    page.get_by_text("P2 full (from the agents' state messages)").wait_for()
+    box = page.get_by_label("Scenario", exact=True)
+    assert box.input_value() == ""  # the service publishes no scenario: no guess shown
+    box.fill("spiral")
     page.get_by_role("button", name="Set scenario").click()
     page.get_by_text("SET_SCENARIO refused").first.wait_for()
     page.get_by_text("not supported live").first.wait_for()
