@@ -31,10 +31,21 @@ commanded u_tr), the leader's reference is read at t_ref + L^, and a follower's 
 states are moved by L^ along their first planned input so that it compares positions at
 one time.
 
-Staleness. A neighbour whose data is older than ``stale_after_samples`` T (sim time) is
-reported (log, telemetry failsafe NEIGHBOUR_STALE) while its last plan is extrapolated
-(``FollowerMpc.solve(now_s=)`` ages it by whole samples); older than ``hold_after_samples`` T
-the follower is put in HOLD over MAVLink and stops sending setpoints until RESUME.
+Staleness. Ages are sim time: the follower's own vehicle clock minus the message's stamp
+(the sender's vehicle clock; the swarm's one epoch makes them comparable). A neighbour
+whose data is older than ``stale_after_samples`` T is reported (log, telemetry failsafe
+NEIGHBOUR_STALE) while its last plan is extrapolated (``FollowerMpc.solve(now_s=)`` ages it
+by whole samples); older than ``hold_after_samples`` T the follower is put in HOLD over
+MAVLink and stops sending setpoints. It recovers by itself: once every neighbour is younger
+than the stale age again, it solves, streams that setpoint (the vehicle in HOLD keeps it)
+and then switches back to OFFBOARD, as PX4 requires (:func:`gcs.service_support.freshness`).
+
+A process without the leader (a spread swarm) does not arm until every neighbour of its
+followers (and the leader) has been heard FRESH relative to its own vehicle's clock
+(``fresh_timeout_s`` wall, then exit code 1 with the ages): a late starter may find old
+messages in the bus table, and judging those would hold it at its first step. Its step
+solved before the OFFBOARD switch never holds. It finishes like the leader's process: after
+the scenario's steps, or as soon as the leader's liveliness token goes away.
 
 Commands from viewers are decided by :func:`gcs.service_commands.decide` on the Zenoh thread
 and carried out here, on the control thread.
@@ -71,8 +82,8 @@ from gcs.metrics import compute_metrics, summary_ms, time_to_converge, write_met
 from gcs.runlog import RunLogWriter, make_row, read_run_log
 from gcs.service_setpoints import SetpointStream
 from gcs.service_commands import Action, ActionKind, CommandContext, Phase, decide
-from gcs.service_support import (advance_neighbour, neighbour_data, predict_leader_view, predict_translational_view, view_of,
-                                 viewer_telemetry)
+from gcs.service_support import (FreshVerdict, advance_neighbour, freshness, neighbour_data, predict_leader_view,
+                                 predict_translational_view, view_of, viewer_telemetry)
 from vehicles.dynamics import DynamicsModel
 from vehicles.params import PAPER_QUAD, QuadParams
 
@@ -109,6 +120,7 @@ class ServiceConfig:
     compensate_latency: bool = True
     speedup_hint: float = 1.0
     connect_timeout_s: float = 30.0
+    fresh_timeout_s: float = 120.0  # wall: a leaderless process waits this long for fresh neighbour data
 
     def __post_init__(self) -> None:
         agents = tuple(self.formation.agents) if self.agents is None else tuple(int(a) for a in self.agents)
@@ -123,6 +135,8 @@ class ServiceConfig:
             raise ValueError(f"duration must be > 0 s, got {self.duration_s}")
         if not 0 < self.stale_after_samples < self.hold_after_samples:
             raise ValueError("need 0 < stale_after_samples < hold_after_samples")
+        if not (math.isfinite(self.fresh_timeout_s) and self.fresh_timeout_s > 0):
+            raise ValueError(f"fresh_timeout_s must be > 0, got {self.fresh_timeout_s}")
         object.__setattr__(self, "follower", replace(self.follower, info=self.info))
 
 
@@ -146,6 +160,10 @@ class FormationService:
         self._step_offsets: list[float] = []
         self.stale_events: list[tuple[float, int, int]] = []  # (t_sim, follower, neighbour)
         self.held_followers: set[int] = set()
+        self.holds = 0  # follower HOLDs on stale data, and recoveries from them
+        self.resumes = 0
+        self._leader_seen_alive = False
+        self._resumed_at: dict[int, float] = {}  # follower -> t_k of its last OFFBOARD after a HOLD
         self.reengaged = 0
         self._stale: dict[int, set[int]] = {}
         self._last: dict[int, dict] = {}  # per agent: solve_s, error_m, target for viewers
@@ -252,13 +270,54 @@ class FormationService:
             self._shutdown()
 
     def _autostart(self) -> None:
-        if self.leader is None:  # a follower-only process starts when its leader is heard
-            log.info("waiting for the leader's state on the bus")
-            while not self._stop.is_set() and self.bus.latest_state(self.leader_id) is None:
-                self._stop.wait(0.05)
+        if self.leader is None and not self._wait_fresh_neighbours():
+            return
         with self._lock:
             self.phase = Phase.RUNNING
         self._actions.put(Action(ActionKind.START))
+
+    def _needed_remote(self) -> set[int]:
+        """Agents this process needs data from and does not host: its followers' neighbours
+        and the leader (whose position the logged formation error is measured from)."""
+        need = {j for a in self.followers.values() for j in a.neighbours} | {self.leader_id}
+        return need - set(self.hosted)
+
+    def _wait_fresh_neighbours(self) -> bool:
+        """A leaderless process: wait (``fresh_timeout_s`` wall) until every needed remote
+        agent has a message on the bus stamped within the stale age of this process's own
+        vehicle clock; False (exit code 1, reason logged) if not."""
+        need, c = self._needed_remote(), self.config
+        fresh_s = c.stale_after_samples * self.T
+        log.info("waiting for fresh data from agents %s on the bus (up to %.0f s)", sorted(need), c.fresh_timeout_s)
+        deadline = time.monotonic() + c.fresh_timeout_s
+        ages: dict[int, float] = {}
+        while not self._stop.is_set():
+            t_now = max(l.telemetry().t_sim_s for l in self.links.values())
+            states = self.bus.latest_states()
+            ages = {j: t_now - states[j].t_sim_s if j in states else math.inf for j in need}
+            if all(a <= fresh_s for a in ages.values()):
+                log.info("fresh data from %s (ages %s s sim): starting", sorted(need),
+                         {j: round(a, 3) for j, a in ages.items()})
+                return True
+            if time.monotonic() > deadline:
+                log.error("no fresh data from agent(s) %s within %.0f s (ages in sim s, inf = never heard: %s; "
+                          "fresh = under %.2f s): not starting", sorted(j for j, a in ages.items() if a > fresh_s),
+                          c.fresh_timeout_s, {j: round(a, 3) for j, a in ages.items()}, fresh_s)
+                print(f"mavswarm: error: no fresh neighbour data within {c.fresh_timeout_s:.0f} s "
+                      f"(ages {ages})", flush=True)
+                self.exit_code = 1
+                self._stop.set()
+                return False
+            self._stop.wait(0.05)
+        return False
+
+    def _leader_gone(self) -> bool:
+        """A leaderless process: the leader's liveliness token was seen and is gone now."""
+        if self.leader is not None:
+            return False
+        alive = (Role.LEADER, self.leader_id) in self.bus.alive()
+        self._leader_seen_alive |= alive
+        return self._leader_seen_alive and not alive
 
     def _loop(self) -> None:
         n_steps = int(math.floor(self.config.duration_s / self.T + 1e-9)) + 1
@@ -272,6 +331,10 @@ class FormationService:
             except queue.Empty:
                 pass
             if self.phase is Phase.RUNNING and self._t_next is not None:
+                if self._leader_gone():
+                    log.warning("the leader's process is gone (liveliness token): finishing")
+                    self._finish()
+                    continue
                 try:
                     self._step(self._t_next, self._k_ref * self.T)
                 except LinkError as e:  # a vehicle fell silent: land/hold the others and stop
@@ -328,6 +391,9 @@ class FormationService:
                     agent.mpc.set_offsets(self.formation.offsets(i))
         except Exception as e:  # a refused MAVLink command: report, keep the service up
             log.error("action %s failed: %s", k.name, e)
+            if k is ActionKind.START and self.config.autostart and self.config.exit_when_done:
+                self.exit_code = 1  # unattended: nobody would send START again; do not idle forever
+                self._stop.set()
 
     def _enter_offboard(self, arm: bool) -> None:
         """Arm, stream the first step's setpoints, then switch to OFFBOARD (as PX4 requires).
@@ -476,8 +542,12 @@ class FormationService:
         p_lead = lead_view.p_enu_m if lead_view is not None else \
             (advance_neighbour(heard[self.leader_id], t_k - heard[self.leader_id].t_s).x_tr[:3]
              if self.leader_id in heard else np.full(3, math.nan))
+        resume: list[int] = []
         for i, agent in self.followers.items():
-            if i in self.held_followers or not self._fresh_enough(i, agent, heard, t_k):
+            verdict = self._freshness(i, agent, heard, t_k)
+            if verdict is FreshVerdict.RESUME:
+                resume.append(i)
+            elif verdict is not FreshVerdict.STEP:
                 continue
             v = views[i]
             u_last = self._last.get(i, {}).get("u_tr", np.zeros(3))
@@ -496,7 +566,8 @@ class FormationService:
             published[i] = (pub, ("follower", target, fs.euler_ref_rad, err, att, fs.solve_s,
                                   fs.result.status.name, fs.result.fallback))
         if not self._pre_step:
-            self._reengage(snaps, published)
+            self._reengage(snaps, published, t_k)
+            self._resume(resume, t_k)
         for s, (pub, row) in published.items():  # publish after every solve: k-1 data for all
             nbytes = self._ports[s].publish_state(_WIRE[self.info], pub.t_s, pub.x_tr, pub.u_plan)
             if self._out is not None:
@@ -510,19 +581,35 @@ class FormationService:
             self.step_late_s.append(max(0.0, max(self._step_offsets)))
         self._steps += 1
 
-    def _reengage(self, snaps, published) -> None:
+    def _reengage(self, snaps, published, t_k: float) -> None:
         """A vehicle that its onboard failsafe put in HOLD (setpoints late, e.g. a stall of
         this machine) while the run goes on is switched back to OFFBOARD: this step's setpoint
         was just sent, so the switch is accepted."""
         for s in published:
             sn = snaps[s]
-            if sn.armed and sn.mode is FlightMode.HOLD and s not in self.held_followers:
+            # the mode comes with the 1 Hz (sim) HEARTBEAT: just after a resume it still says HOLD
+            recent = t_k - self._resumed_at.get(s, -math.inf) < 1.5
+            if sn.armed and sn.mode is FlightMode.HOLD and s not in self.held_followers and not recent:
                 log.warning("vehicle %d left OFFBOARD (onboard failsafe): re-entering OFFBOARD", s)
                 try:
                     self.links[s].set_mode(FlightMode.OFFBOARD)
                     self.reengaged += 1
                 except Exception as e:
                     log.error("vehicle %d: OFFBOARD re-entry failed: %s", s, e)
+
+    def _resume(self, followers: list[int], t_k: float) -> None:
+        """Held followers whose data is fresh again: this step's setpoint was just streamed
+        (the vehicle in HOLD keeps it), so OFFBOARD is accepted; the keep-alive takes over."""
+        for i in followers:
+            try:
+                self.links[i].set_mode(FlightMode.OFFBOARD)
+            except Exception as e:  # stays held; the next fresh step tries again
+                log.error("follower %d: OFFBOARD after HOLD failed: %s", i, e)
+                continue
+            self.held_followers.discard(i)
+            self._resumed_at[i] = t_k
+            self.resumes += 1
+            log.warning("follower %d: neighbour data fresh again: setpoint streamed, back in OFFBOARD", i)
 
     def _keep_alive(self) -> None:
         if self.phase is Phase.RUNNING:
@@ -544,30 +631,30 @@ class FormationService:
         if self._lat_file is not None:
             self._lat_file.write(f"{t_k!r},{sysid},{1e3 * lat!r},{1e3 * (at_vehicle - t_k)!r}\n")
 
-    def _fresh_enough(self, i: int, agent: FollowerAgent, heard: Mapping[int, NeighbourData], t_k: float) -> bool:
-        """Staleness by sim-time age: report past stale_after, HOLD the follower past hold_after."""
-        c, stale_now = self.config, set()
-        worst = 0.0
-        for j in agent.neighbours:
-            age = t_k - heard[j].t_s if j in heard else math.inf
-            worst = max(worst, age)
-            if age > c.stale_after_samples * self.T + 1e-9:
-                stale_now.add(j)
-        for j in stale_now - self._stale.get(i, set()):
+    def _freshness(self, i: int, agent: FollowerAgent, heard: Mapping[int, NeighbourData],
+                   t_now_s: float) -> FreshVerdict:
+        """Follower i's staleness verdict by sim-time age on its own vehicle's clock; reports
+        newly stale neighbours and carries out a HOLD."""
+        c = self.config
+        f = freshness(agent.neighbours, {j: d.t_s for j, d in heard.items()}, t_now_s,
+                      c.stale_after_samples * self.T, c.hold_after_samples * self.T,
+                      held=i in self.held_followers, starting=self._pre_step)
+        for j in f.stale - self._stale.get(i, set()):
             log.warning("follower %d: neighbour %d stale (age %.2f s sim > %.2f s): extrapolating its plan",
-                        i, j, t_k - heard[j].t_s if j in heard else math.inf, c.stale_after_samples * self.T)
-            self.stale_events.append((t_k, i, j))
-        self._stale[i] = stale_now
-        if worst > c.hold_after_samples * self.T + 1e-9:
-            log.error("follower %d: neighbour data %.2f s old (> %.2f s): HOLD", i, worst,
-                      c.hold_after_samples * self.T)
+                        i, j, t_now_s - heard[j].t_s if j in heard else math.inf, c.stale_after_samples * self.T)
+            self.stale_events.append((t_now_s, i, j))
+        self._stale[i] = set(f.stale)
+        if f.verdict is FreshVerdict.HOLD:
+            log.error("follower %d: neighbour data %.2f s old (> %.2f s): HOLD until it is fresh again", i,
+                      f.worst_age_s, c.hold_after_samples * self.T)
             self.held_followers.add(i)
+            self.holds += 1
+            self._last.setdefault(i, {})["u_tr"] = np.zeros(3)  # HOLD hovers: no commanded acceleration
             try:
                 self.links[i].set_mode(FlightMode.HOLD)
             except Exception as e:
                 log.error("follower %d: HOLD failed: %s", i, e)
-            return False
-        return j_all_known(agent, heard)
+        return f.verdict
 
     # ------------------------------------------------------------ viewers and shutdown
     def _telemetry_loop(self) -> None:
@@ -631,6 +718,7 @@ class FormationService:
                      for f in (0.1, 0.5, 1.0)},
                  "stale_events": len(self.stale_events), "offboard_reentries": self.reengaged,
                  "setpoint_keepalives": self.setpoints.resent, "held_followers": sorted(self.held_followers),
+                 "follower_holds": self.holds, "follower_resumes": self.resumes,
                  "latency_compensation": c.compensate_latency}
         if self.leader_id in rlog.vehicles:
             metrics = compute_metrics(
@@ -649,7 +737,3 @@ def follower_metrics(sysid: int, cols: Mapping[str, np.ndarray]) -> dict:
             "formation_error_final_m": float(cols["error_m"][-1]),
             "upper_solve_ms": summary_ms(cols["solve_ms"])}
 
-
-def j_all_known(agent: FollowerAgent, heard: Mapping[int, NeighbourData]) -> bool:
-    """Every neighbour has been heard at least once (else the follower waits)."""
-    return all(j in heard for j in agent.neighbours)

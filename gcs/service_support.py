@@ -6,7 +6,10 @@ No sockets and no clocks here; the service passes times in.
 
 from __future__ import annotations
 
+import enum
 import math
+from dataclasses import dataclass
+from typing import Collection, Mapping
 
 import numpy as np
 
@@ -21,7 +24,7 @@ from vehicles.integrators import rk4_step
 from vehicles.params import QuadParams
 
 __all__ = ["view_of", "predict_leader_view", "predict_translational_view", "neighbour_data", "advance_neighbour",
-           "viewer_telemetry", "wire_mode"]
+           "viewer_telemetry", "wire_mode", "Freshness", "FreshVerdict", "freshness"]
 
 
 def view_of(snap: VehicleTelemetry, model: DynamicsModel) -> KinematicView:
@@ -104,3 +107,43 @@ def viewer_telemetry(snap: VehicleTelemetry, role: Role, failsafe: Failsafe, sol
                      solve_s if solve_s is None or math.isfinite(solve_s) else None,
                      error_m if error_m is None or math.isfinite(error_m) else None,
                      None if target_enu_m is None else tuple(float(c) for c in target_enu_m))
+
+
+class FreshVerdict(enum.Enum):
+    """What a follower does with its neighbours' data at one step."""
+
+    STEP = "step"  # solve and send (stale neighbours, if any, are extrapolated)
+    WAIT = "wait"  # a neighbour never heard: no solve, no setpoint (before the start only)
+    HOLD = "hold"  # flying, data older than the hold age: put the vehicle in HOLD
+    STAY_HELD = "stay_held"  # held and still not fresh: keep holding
+    RESUME = "resume"  # held and fresh again: solve, stream the setpoint, then OFFBOARD
+
+
+@dataclass(frozen=True)
+class Freshness:
+    verdict: FreshVerdict
+    stale: frozenset[int]  # neighbours older than the stale age (reported, extrapolated)
+    worst_age_s: float  # the oldest neighbour's age (inf: one never heard)
+
+
+def freshness(neighbours: Collection[int], stamps_s: Mapping[int, float], t_now_s: float, stale_s: float,
+              hold_s: float, *, held: bool, starting: bool) -> Freshness:
+    """The staleness decision of one follower at sim time ``t_now_s`` (its own vehicle's clock;
+    ``stamps_s``: each heard neighbour's message stamp, the sender's vehicle clock; one shared
+    epoch makes them comparable). ``starting``: the step solved before the OFFBOARD switch,
+    which never holds (the data was checked fresh before arming; a slow arm must not leave the
+    vehicle without the setpoint OFFBOARD needs). A held follower resumes only once every
+    neighbour is younger than the STALE age, not just the hold age: a hysteresis, so that data
+    hovering around the hold age does not toggle the mode every step."""
+    if not 0 < stale_s < hold_s:
+        raise ValueError(f"need 0 < stale_s < hold_s, got {stale_s}, {hold_s}")
+    ages = {j: (t_now_s - stamps_s[j]) if j in stamps_s else math.inf for j in neighbours}
+    worst = max(ages.values(), default=0.0)
+    stale = frozenset(j for j, a in ages.items() if a > stale_s + 1e-9)
+    if held:
+        return Freshness(FreshVerdict.RESUME if not stale else FreshVerdict.STAY_HELD, stale, worst)
+    if math.isinf(worst) and starting:
+        return Freshness(FreshVerdict.WAIT, stale, worst)
+    if worst > hold_s + 1e-9 and not starting:
+        return Freshness(FreshVerdict.HOLD, stale, worst)
+    return Freshness(FreshVerdict.STEP, stale, worst)

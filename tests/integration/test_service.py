@@ -5,7 +5,8 @@ loopback TCP, free ports, every process stopped by PID (also on failure).
   metrics.json, run.csv and readable .tlog files;
 - SIGINT of ``mavswarm demo --headless`` leaves no process behind and readable logs;
 - a spread swarm (``mavswarm formation --agent 1`` and ``--agent 2`` in two processes):
-  killing the leader's process makes the follower report its neighbour stale and HOLD.
+  killing the leader's process makes the follower hold and exit; pausing it (SIGSTOP) past
+  the hold age holds the follower, which resumes by itself when the leader does.
 """
 
 from __future__ import annotations
@@ -170,32 +171,72 @@ def test_sigint_of_demo_leaves_no_process_and_readable_logs(tmp_path):
     assert tlog_types(out / "vehicle-2.tlog").get("SET_ATTITUDE_TARGET", 0) >= 5
 
 
-def test_spread_swarm_follower_holds_when_its_leader_goes_stale(tmp_path):
-    sc = builtin_scenario("line")
+def _leader_and_follower(tmp_path, duration_s: float, speedup: float):
+    """Common flags of a 2-process spread swarm (line: leader 1, follower 2)."""
     base = free_base_port(2)
     z_leader, z_follower = free_tcp_port(), free_tcp_port()
-    starts = tuple(s for s in sc.starts if s.sysid in (1, 2))
-    common = ["--scenario=line", "--duration=120", "--speedup=2", f"--base-port={base}", "--log-level=INFO"]
-    with Swarm(SwarmConfig(starts=starts, base_port=base, speedup=2.0, log_dir=tmp_path / "vehicles")) as swarm:
+    starts = tuple(s for s in builtin_scenario("line").starts if s.sysid in (1, 2))
+    common = ["--scenario=line", f"--duration={duration_s}", f"--speedup={speedup}", f"--base-port={base}",
+              "--log-level=INFO"]
+    swarm = Swarm(SwarmConfig(starts=starts, base_port=base, speedup=speedup, log_dir=tmp_path / "vehicles"))
+    leader_args = ["formation", "--agent=1", f"--zenoh-listen=tcp/127.0.0.1:{z_leader}",
+                   f"--log-dir={tmp_path / 'l'}", *common]
+    follower_args = ["formation", "--agent=2", f"--zenoh-listen=tcp/127.0.0.1:{z_follower}",
+                     f"--zenoh-connect=tcp/127.0.0.1:{z_leader}", f"--log-dir={tmp_path / 'f'}", *common]
+    return swarm, leader_args, follower_args
+
+
+def test_spread_swarm_follower_holds_and_exits_when_its_leader_dies(tmp_path):
+    """SIGKILL of the leader's process: the follower stops flying on its data (stale ->
+    HOLD, or at once when the leader's liveliness token goes) and exits by itself, 0."""
+    swarm, leader_args, follower_args = _leader_and_follower(tmp_path, 120, 2.0)
+    with swarm:
         swarm.wait_ready(60)
-        leader = Proc(["formation", "--agent=1", f"--zenoh-listen=tcp/127.0.0.1:{z_leader}", *common],
-                      tmp_path / "leader.log")
-        follower = Proc(["formation", "--agent=2", f"--zenoh-listen=tcp/127.0.0.1:{z_follower}",
-                         f"--zenoh-connect=tcp/127.0.0.1:{z_leader}", f"--log-dir={tmp_path / 'f'}", *common],
-                        tmp_path / "follower.log")
+        leader = Proc(leader_args, tmp_path / "leader.log")
+        follower = Proc(follower_args, tmp_path / "follower.log")
         try:
             assert poll(lambda: rows(tmp_path / "f" / "run-2.csv") >= 10, 150, follower), \
                 follower.text() + leader.text()
             leader.stop(signal.SIGKILL)  # the leader's agent dies: its data ages on the bus
-            assert poll(lambda: "HOLD" in follower.text() and "stale" in follower.text(), 60, follower), \
-                follower.text()
+            rc = follower.p.wait(60)
             text = follower.text()
-            assert "neighbour 1 stale" in text and "Mode HOLD" in text, text
+            assert rc == 0, text
+            assert "leader's process is gone" in text or "HOLD until it is fresh again" in text, text
+            assert "scenario done" in text, text
         finally:
             leader.stop(signal.SIGKILL)
-            assert follower.stop() == 0, follower.text()
+            follower.stop()
     log = read_run_log(tmp_path / "f" / "run-2.csv")
     assert list(log.vehicles) == [2]
+
+
+def test_spread_swarm_held_follower_resumes_when_its_leader_comes_back(tmp_path):
+    """SIGSTOP of the leader's process for longer than the hold age (6 T sim), SIGCONT: the
+    follower holds on the stale data, then, fresh again, streams a setpoint, re-enters
+    OFFBOARD by itself, converges, and both processes exit at the end of the scenario."""
+    swarm, leader_args, follower_args = _leader_and_follower(tmp_path, 26, 2.0)
+    with swarm:
+        swarm.wait_ready(60)
+        follower = Proc(follower_args, tmp_path / "follower.log")  # first: it waits for fresh data
+        leader = Proc(leader_args, tmp_path / "leader.log")
+        try:
+            assert poll(lambda: rows(tmp_path / "f" / "run-2.csv") >= 10, 150, follower), \
+                follower.text() + leader.text()
+            leader.p.send_signal(signal.SIGSTOP)
+            try:  # hold age 1.8 s sim = 0.9 s wall at speed-up 2; well under Zenoh's 10 s lease
+                assert poll(lambda: "HOLD until it is fresh again" in follower.text(), 20, follower), follower.text()
+            finally:
+                leader.p.send_signal(signal.SIGCONT)
+            assert poll(lambda: "back in OFFBOARD" in follower.text(), 30, follower), follower.text()
+            assert leader.p.wait(120) == 0, leader.text()
+            assert follower.p.wait(60) == 0, follower.text()
+        finally:
+            leader.p.send_signal(signal.SIGCONT)
+            leader.stop()
+            follower.stop()
+    m = json.loads((tmp_path / "f" / "metrics-2.json").read_text())
+    assert m["follower_holds"] >= 1 and m["follower_resumes"] >= 1 and m["held_followers"] == [], m
+    assert m["followers"][0]["formation_error_final_m"] < 0.5, m["followers"][0]
 
 
 def test_viewer_commands_over_zenoh_drive_the_service(tmp_path):

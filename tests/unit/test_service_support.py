@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from gcs.control.follower_mpc import InfoPattern, NeighbourData
 from gcs.links.codec import decode, encode_state_full, encode_state_limited
@@ -48,3 +49,40 @@ def test_neighbour_data_from_either_payload_for_either_pattern():
     d = neighbour_data(lim, InfoPattern.LIMITED)
     assert d.t_s == 1.5 and d.sysid == 2
     np.testing.assert_allclose(d.x_tr, x)
+
+
+# ---------------------------------------------------------------- staleness decision
+from gcs.service_support import FreshVerdict, freshness  # noqa: E402
+
+
+def _fr(stamps, t, *, held=False, starting=False):
+    return freshness((1, 2), stamps, t, 0.9, 1.8, held=held, starting=starting)
+
+
+def test_fresh_neighbours_step_and_stale_ones_are_reported_but_still_step():
+    assert _fr({1: 10.0, 2: 10.0}, 10.3).verdict is FreshVerdict.STEP
+    f = _fr({1: 10.0, 2: 9.0}, 10.3)
+    assert f.verdict is FreshVerdict.STEP and f.stale == {2} and abs(f.worst_age_s - 1.3) < 1e-12
+
+
+def test_data_older_than_the_hold_age_holds_a_flying_follower_but_never_the_first_step():
+    assert _fr({1: 10.0, 2: 6.6}, 10.0).verdict is FreshVerdict.HOLD
+    # the step solved before the OFFBOARD switch: 3.4 s old data is extrapolated, not held
+    assert _fr({1: 10.0, 2: 6.6}, 10.0, starting=True).verdict is FreshVerdict.STEP
+
+
+def test_a_neighbour_never_heard_waits_at_the_start_and_holds_in_flight():
+    assert _fr({1: 10.0}, 10.0, starting=True).verdict is FreshVerdict.WAIT
+    assert _fr({1: 10.0}, 10.0).verdict is FreshVerdict.HOLD
+
+
+def test_a_held_follower_resumes_only_below_the_stale_age():
+    assert _fr({1: 10.0, 2: 8.0}, 10.0, held=True).verdict is FreshVerdict.STAY_HELD  # 2 s: above hold
+    assert _fr({1: 10.0, 2: 8.9}, 10.0, held=True).verdict is FreshVerdict.STAY_HELD  # 1.1 s: below hold, still stale
+    assert _fr({1: 10.0, 2: 9.5}, 10.0, held=True).verdict is FreshVerdict.RESUME
+    assert _fr({1: 10.0}, 10.0, held=True).verdict is FreshVerdict.STAY_HELD
+
+
+def test_freshness_rejects_inverted_ages():
+    with pytest.raises(ValueError, match="stale_s < hold_s"):
+        freshness((1,), {1: 0.0}, 0.0, 2.0, 1.0, held=False, starting=False)
