@@ -141,7 +141,9 @@ def fly(n_followers: int, speedup: float, duration_s: float, info: str, out: Pat
             f = m["followers"][0]
             ent = {"time_to_s": f["time_to_formation_s"], "error_final_m": f["formation_error_final_m"]}
         ent.update(rc=codes[s], late_ms=m.get("control_step_late_ms"), latency_ms=m.get("latency_ms"),
-                   stale_events=m.get("stale_events"), held=m.get("held_followers"))
+                   stale_events=m.get("stale_events"), held=m.get("held_followers"),
+                   holds=m.get("follower_holds"), resumes=m.get("follower_resumes"),
+                   reentries=m.get("offboard_reentries"))
         rows[s] = ent
     return {"followers": n_followers, "speedup": speedup, "duration_s": duration_s, "info": info,
             "wall_s": round(wall, 1), "scenario_file": str(scen), "agents": rows,
@@ -171,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     r = fly(args.followers, args.speedup, args.duration, args.info, out)
     print(f"{1 + args.followers} agents in {2 + 1 + args.followers} processes, speedup {args.speedup}, "
           f"{args.duration} s sim, info {args.info}, wall {r['wall_s']} s, load {r['load']}")
-    print("agent  rc  time_to(s)  error_final(m)  late p95/max ms  latency med/p95 ms  stale")
+    print("agent  rc  time_to(s)  error_final(m)  late p95/max ms  latency med/p95 ms  stale  holds/resumes")
     for s, e in r["agents"].items():
         if "error" in e:
             print(f"{s:5d}  {e['rc']}  {e['error']}")
@@ -179,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
         late, lat = e["late_ms"] or {}, e["latency_ms"] or {}
         f = lambda v: "-" if v is None else f"{v:.1f}"  # noqa: E731
         print(f"{s:5d}  {e['rc']}  {f(e['time_to_s']):>9}  {e['error_final_m']:.4f}  "
-              f"{f(late.get('p95'))}/{f(late.get('max'))}  {f(lat.get('median'))}/{f(lat.get('p95'))}  {e['stale_events']}")
+              f"{f(late.get('p95'))}/{f(late.get('max'))}  {f(lat.get('median'))}/{f(lat.get('p95'))}  {e['stale_events']}  {e['holds']}/{e['resumes']}")
     print("all converged" if r["all_formed"] else "NOT all converged")
     if args.json:
         args.json.write_text(json.dumps(r, indent=2) + "\n")
