@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out or Path(tempfile.mkdtemp(prefix="service-capacity-"))
     out.mkdir(parents=True, exist_ok=True)
     rows = []
-    print(f"logs in {out}; T = {T_S} s; 2 x {os.cpu_count()} cpus, load {os.getloadavg()[0]:.2f}", flush=True)
+    print(f"logs in {out}; T = {T_S} s; {os.cpu_count()} cpus, load {os.getloadavg()[0]:.2f}", flush=True)
     print(" N  rc  late med/p95/max ms  >0.1T  >T   lat med/p95 ms  lead err  worst err  formed  worst ttf  load")
     for n in args.ns:
         r = run_one(n, args.duration, args.scenario, args.info, out)

@@ -115,7 +115,7 @@ def fly(n_followers: int, speedup: float, duration_s: float, info: str, out: Pat
         p1 = free_tcp_port()
         agents[1] = Child(["formation", "--agent=1", f"--zenoh-listen=tcp/127.0.0.1:{p1}",
                            f"--log-dir={out / 'agent-1'}", *common], out / "agent-1.log")
-        for s in sc.formation.followers:  # followers start first; they wait for the leader on the bus
+        for s in sc.formation.followers:  # each waits for fresh data from its neighbours on the bus
             agents[s] = Child(["formation", f"--agent={s}", f"--zenoh-listen=tcp/127.0.0.1:{free_tcp_port()}",
                                f"--zenoh-connect=tcp/127.0.0.1:{p1}", f"--log-dir={out / f'agent-{s}'}",
                                *common], out / f"agent-{s}.log")
