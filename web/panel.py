@@ -103,9 +103,7 @@ class ControlPanel:
             self._button("Take off", lambda: Command.takeoff(float(self._alt.value)))
             # The service publishes no scenario name: the box starts empty rather than show
             # a guess (mavswarm demo/formation --scenario decides; SET_SCENARIO asks for one).
-            self._scenario = gui.add_text("Scenario", initial_value="",
-                                          hint="the service does not publish its scenario; type "
-                                               "a name (line, spiral) to request one")
+            self._scenario = gui.add_text("Scenario", initial_value="")
             self._button("Set scenario", self._scenario_command)
             self._button("Start scenario", Command.start)
             self._button("Pause (hold)", Command.hold)

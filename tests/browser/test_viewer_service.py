@@ -30,12 +30,15 @@ def _stop(proc: subprocess.Popen, sig=signal.SIGTERM, grace_s: float = 30.0) -> 
             proc.wait()
 
 
-def _read_until(proc: subprocess.Popen, pattern: str, timeout_s: float) -> re.Match | None:
+def _read_until(proc: subprocess.Popen, pattern: str, timeout_s: float,
+                seen: list[str] | None = None) -> re.Match | None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         line = proc.stdout.readline()
         if not line:
             return None
+        if seen is not None:
+            seen.append(line)
         if m := re.search(pattern, line):
             return m
     return None
@@ -64,10 +67,11 @@ def demo_viewer_url(demo):
     proc = subprocess.Popen(
         [sys.executable, "-m", "mavswarm", "view", "--zenoh-connect", demo, "--swarm", "webdemo",
          "--port", str(free_tcp_port())],
-        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        m = _read_until(proc, r"open (http://\S+)", DEADLINE_S)
-        assert m is not None, "mavswarm view printed no URL"
+        seen: list[str] = []
+        m = _read_until(proc, r"open (http://\S+)", DEADLINE_S, seen)
+        assert m is not None, "mavswarm view printed no URL; it said:\n" + "".join(seen)[-3000:]
         yield m.group(1)
     finally:
         _stop(proc, grace_s=10.0)
@@ -81,7 +85,8 @@ def test_viewer_shows_the_demo_and_its_refusals(demo_viewer_url, browser):  # no
     page.get_by_text("Service: alive").wait_for()
     # the demo flies P2 (its --info default): the panel shows what the state messages carry
     page.get_by_text("P2 full (from the agents' state messages)").wait_for()
-    box = page.get_by_label("Scenario", exact=True)
+    # Viser 1.1.1's text input is not tied to its label (the label's `for` names no element)
+    box = page.locator("div:has(> div > p > label:text-is('Scenario')) input").first
     assert box.input_value() == ""  # the service publishes no scenario: no guess shown
     box.fill("spiral")
     page.get_by_role("button", name="Set scenario").click()
