@@ -163,7 +163,7 @@ class FormationService:
         self.holds = 0  # follower HOLDs on stale data, and recoveries from them
         self.resumes = 0
         self._leader_seen_alive = False
-        self._resumed_at: dict[int, float] = {}  # follower -> t_k of its last OFFBOARD after a HOLD
+        self._resumed_at: dict[int, float] = {}  # vehicle -> t_k of its last OFFBOARD re-entry or resume
         self.reengaged = 0
         self._stale: dict[int, set[int]] = {}
         self._last: dict[int, dict] = {}  # per agent: solve_s, error_m, target for viewers
@@ -593,6 +593,7 @@ class FormationService:
                 log.warning("vehicle %d left OFFBOARD (onboard failsafe): re-entering OFFBOARD", s)
                 try:
                     self.links[s].set_mode(FlightMode.OFFBOARD)
+                    self._resumed_at[s] = t_k  # not again on the next steps' stale HEARTBEAT mode
                     self.reengaged += 1
                 except Exception as e:
                     log.error("vehicle %d: OFFBOARD re-entry failed: %s", s, e)
