@@ -54,6 +54,7 @@ class Kind(IntEnum):
     TELEMETRY = 3
     COMMAND = 4
     COMMAND_REPLY = 5
+    SERVICE_STATUS = 6  # the service's phase, settings and formation (status_codec)
 
 
 class RejectReason(IntEnum):
@@ -409,7 +410,7 @@ def decode_header(buf: bytes) -> Header:
 def decode(buf: bytes, *, kinds: frozenset[Kind] | None = None, sysid: int | None = None):
     """Decode any payload; ``kinds``: the kinds allowed on this key; ``sysid``: the key's sysid.
 
-    Returns StateLimited | StateFull | Telemetry | Command | CommandReply.
+    Returns StateLimited | StateFull | Telemetry | Command | CommandReply | ServiceStatus.
     """
     buf = bytes(buf)
     h = decode_header(buf)
@@ -426,18 +427,23 @@ def decode(buf: bytes, *, kinds: frozenset[Kind] | None = None, sysid: int | Non
         return _decode_telemetry(buf, h)
     if h.kind is Kind.COMMAND:
         return _cmd.decode_command(buf, h)
+    if h.kind is Kind.SERVICE_STATUS:
+        return _status.decode_service_status(buf, h)
     return _cmd.decode_command_reply(buf, h)
 
 
 def message_size(kind: Kind, horizon: int = 10) -> int:
-    """Bytes on the wire of a message of ``kind`` (commands: without their text)."""
+    """Bytes on the wire of a message of ``kind`` (commands: without their text; service
+    status: its fixed part, without scenario, slots and edges)."""
     return {Kind.STATE_LIMITED: _LIMITED.size,
             Kind.STATE_FULL: _FULL_HEAD.size + 8 * (6 + 3 * horizon),
             Kind.TELEMETRY: _TELEM.size,
             Kind.COMMAND: _cmd.COMMAND_FIXED.size,
-            Kind.COMMAND_REPLY: _cmd.REPLY_FIXED.size}[Kind(kind)]
+            Kind.COMMAND_REPLY: _cmd.REPLY_FIXED.size,
+            Kind.SERVICE_STATUS: _status.STATUS_FIXED.size}[Kind(kind)]
 
 
 # The command kinds live in their own module (it imports this one for the header); bound
 # last so that either module may be imported first.
 from gcs.links import command_codec as _cmd  # noqa: E402
+from gcs.links import status_codec as _status  # noqa: E402

@@ -8,6 +8,7 @@ change of layout is a change of this module only.
 mavswarm/<swarm>/agent/<sysid>/state       neighbour state (P2 full or P3 limited), every step
 mavswarm/<swarm>/agent/<sysid>/telemetry   per-vehicle telemetry for viewers
 mavswarm/<swarm>/cmd                       commands: a Zenoh queryable, the reply is the ack
+mavswarm/<swarm>/service/status            the service's phase, settings and formation
 mavswarm/<swarm>/alive/<role>/<sysid>      liveliness tokens
 ```
 """
@@ -80,6 +81,11 @@ class SwarmKeys:
     @property
     def cmd(self) -> str:
         return f"{self.prefix}/cmd"
+
+    @property
+    def service_status(self) -> str:
+        """The service's status: put on change and at 1 Hz, and answered by a queryable."""
+        return f"{self.prefix}/service/status"
 
     def alive(self, role: Role, sysid: int) -> str:
         return f"{self.prefix}/alive/{Role(role).key_chunk}/{_check_id(sysid)}"

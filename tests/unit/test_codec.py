@@ -19,6 +19,7 @@ from gcs.links.command_codec import (
     encode_command_reply,
 )
 from gcs.links.keys import Role, SwarmKeys, parse_agent_key, parse_alive_key
+from gcs.links.status_codec import ServicePhase, encode_service_status, make_status
 
 RNG = np.random.default_rng(7)
 X = RNG.normal(size=6)
@@ -113,7 +114,10 @@ def good_payloads() -> dict[str, bytes]:
             "full": encode_state_full(2, 1, 1.0, X, PLAN),
             "telemetry": encode_telemetry(telemetry(sysid=2)),
             "command": encode_command(Command.set_offset(2, (1.0, 2.0, 3.0))),
-            "reply": encode_command_reply(CommandReply(ReplyStatus.ACCEPTED, CommandCode.LAND, 1, "ok"))}
+            "reply": encode_command_reply(CommandReply(ReplyStatus.ACCEPTED, CommandCode.LAND, 1, "ok")),
+            "status": encode_service_status(make_status(
+                ServicePhase.RUNNING, InfoPattern.FULL, 2.0, "spiral", 1,
+                {2: (2.0, 0.0, 2.0), 3: (4.0, 0.0, 2.0)}, [(2, 1), (3, 2)]))}
 
 
 def reason(buf: bytes, **kw) -> RejectReason:
@@ -260,6 +264,7 @@ def test_key_builders_and_parsers():
     assert k.state(2) == "mavswarm/alpha/agent/2/state"
     assert k.telemetry(17) == "mavswarm/alpha/agent/17/telemetry"
     assert k.cmd == "mavswarm/alpha/cmd"
+    assert k.service_status == "mavswarm/alpha/service/status"
     assert k.alive(Role.FOLLOWER, 3) == "mavswarm/alpha/alive/follower/3"
     assert k.all_states == "mavswarm/alpha/agent/*/state"
     assert parse_agent_key(k, k.state(12)) == (12, "state")
