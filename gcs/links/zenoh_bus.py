@@ -10,6 +10,14 @@ Commands use a Zenoh *queryable* on ``mavswarm/<swarm>/cmd`` rather than a comma
 a reply topic: a query is addressed, carries its payload, and its reply goes back to that one
 querier with a timeout, so a viewer learns "no service answered" without any correlation
 table, and two viewers never see each other's acknowledgements.
+
+The service's status (``mavswarm/<swarm>/service/status``) is put on every change (and at
+1 Hz by the service), and the publishing session also serves the latest one with a
+*queryable* on the same key, which a subscriber queries once when it subscribes. Why a
+queryable rather than relying on the periodic put alone: a viewer that joins late shows the
+real phase and graph at once instead of up to a period later, and nothing has to be
+re-sent to newcomers; the periodic put stays only as a repair for a subscriber whose query
+went out before any service existed.
 """
 
 from __future__ import annotations
@@ -34,6 +42,7 @@ from gcs.links.command_codec import (
 )
 from gcs.links.bus_config import BusConfig, SessionMode, to_zenoh_config
 from gcs.links.keys import Role, SwarmKeys, parse_agent_key, parse_alive_key
+from gcs.links.status_codec import ServiceStatus, encode_service_status
 
 __all__ = ["SessionMode", "BusConfig", "to_zenoh_config", "ZenohBus", "AgentPort",
            "KeyCounters", "CommandTimeout", "poll_until"]
@@ -44,6 +53,7 @@ _STATE_KINDS = frozenset({Kind.STATE_LIMITED, Kind.STATE_FULL})
 _TELEM_KINDS = frozenset({Kind.TELEMETRY})
 _CMD_KINDS = frozenset({Kind.COMMAND})
 _REPLY_KINDS = frozenset({Kind.COMMAND_REPLY})
+_STATUS_KINDS = frozenset({Kind.SERVICE_STATUS})
 _U32 = 0xFFFFFFFF
 
 
@@ -157,6 +167,11 @@ class ZenohBus:
         self._alive: set[tuple[Role, int]] = set()
         self._cmd_seq = 0
         self._warned: set[str] = set()
+        self._status: ServiceStatus | None = None  # the latest received
+        self._status_buf: bytes | None = None  # the latest this session put (its queryable's answer)
+        self._status_pub = None
+        self._status_seq = 0
+        self._on_status: Callable[[ServiceStatus], None] | None = None
 
     # ------------------------------------------------------------ session
     def open(self) -> ZenohBus:
@@ -331,6 +346,8 @@ class ZenohBus:
             if not up and parsed[0] in (Role.LEADER, Role.FOLLOWER):
                 self._states.pop(parsed[1], None)
                 self._telemetry.pop(parsed[1], None)
+            if not up and parsed[0] is Role.SERVICE:  # a restarted service numbers from 0
+                self._status = None
         log.info("%s %d is %s", parsed[0].name.lower(), parsed[1], "alive" if up else "gone")
         if on_change is not None:
             on_change(parsed[0], parsed[1], up)
@@ -347,6 +364,73 @@ class ZenohBus:
             if reply.ok is not None and (p := parse_alive_key(self.keys, str(reply.ok.key_expr))):
                 found.add(p)
         return frozenset(found)
+
+    # ------------------------------------------------------------ service status
+    def publish_service_status(self, msg: ServiceStatus) -> int:
+        """Put ``msg`` (numbered by this bus) and keep it as the answer of the status
+        queryable, declared on the first call. Returns the payload size in bytes."""
+        s = self._require_session()
+        if not isinstance(msg, ServiceStatus):
+            raise ValueError(f"msg must be a ServiceStatus, got {type(msg).__name__}")
+        key = self.keys.service_status
+        with self._lock:
+            buf = encode_service_status(msg, seq=self._status_seq)
+            self._status_seq = (self._status_seq + 1) & _U32
+            self._status_buf = buf
+            first = self._status_pub is None
+            if first:
+                self._status_pub = s.declare_publisher(key)
+                self._decls.append(self._status_pub)
+        if first:
+            self._decls.append(s.declare_queryable(key, self._on_status_query))
+        self._status_pub.put(buf)
+        self._count_tx(key, len(buf))
+        return len(buf)
+
+    def _on_status_query(self, query: zenoh.Query) -> None:
+        with query:
+            with self._lock:
+                buf = self._status_buf
+            if buf is not None:
+                query.reply(self.keys.service_status, buf)
+                self._count_tx(self.keys.service_status, len(buf))
+
+    def subscribe_service_status(self, on_status: Callable[[ServiceStatus], None] | None = None,
+                                 query_timeout_s: float = 2.0) -> None:
+        """Keep the latest service status; subscribe, then ask the service's queryable once
+        (without waiting: its answer arrives on a zenoh thread like a put would)."""
+        s = self._require_session()
+        key = self.keys.service_status
+        self._on_status = on_status
+        self._decls.append(s.declare_subscriber(
+            key, lambda sample: sample.kind == zenoh.SampleKind.PUT and self._take_status(
+                sample.payload.to_bytes())))
+        s.get(key, self._on_status_reply, timeout=query_timeout_s)
+
+    def _on_status_reply(self, reply: zenoh.Reply) -> None:
+        if reply.ok is not None:
+            self._take_status(reply.ok.payload.to_bytes())
+
+    def _take_status(self, buf: bytes) -> None:
+        key = self.keys.service_status
+        try:
+            msg = decode(buf, kinds=_STATUS_KINDS, sysid=0)
+        except DecodeError as e:
+            self._reject(key, len(buf), e)
+            return
+        with self._lock:
+            old = self._status
+            newer = old is None or msg.seq > old.seq
+            if newer:
+                self._status = msg
+            self._count_rx(key, len(buf), stale=not newer)
+        if newer and self._on_status is not None:
+            self._on_status(msg)
+
+    def latest_service_status(self) -> ServiceStatus | None:
+        """The newest status heard (needs ``subscribe_service_status``); None before any."""
+        with self._lock:
+            return self._status
 
     # ------------------------------------------------------------ commands
     def serve_commands(self, handler: Callable[[Command], tuple[ReplyStatus, str]]) -> None:

@@ -356,3 +356,39 @@ def test_bus_config_to_zenoh_config():
 def test_bad_bus_config_is_a_value_error(kw):
     with pytest.raises(ValueError):
         BusConfig(**kw)
+
+
+def test_service_status_reaches_a_late_joiner_at_once_and_follows_changes():
+    """The service puts one status, then nothing: a viewer that joins afterwards has it from
+    the queryable alone; a change reaches it as a put; garbage is rejected; when the service's
+    token goes, the status is forgotten (a restarted service numbers from 0)."""
+    from gcs.links.status_codec import ServicePhase, make_status
+    port = free_port()
+    slots = {2: (2.0, 0.0, 2.0), 3: (4.0, 0.0, 2.0)}
+    first = make_status(ServicePhase.IDLE, InfoPattern.FULL, 1.0, "spiral", 1, slots, [(2, 1), (3, 2)])
+    with ZenohBus(BusConfig.loopback("status", port)) as svc:
+        token = svc.declare_presence(Role.SERVICE, 0)
+        assert svc.publish_service_status(first) == 30 + 6 + 50 + 2 + 4
+        with ZenohBus(BusConfig.loopback("status", None, [port]), node_id=7) as viewer:
+            viewer.watch_alive()
+            got = []
+            viewer.subscribe_service_status(got.append)
+            assert poll_until(lambda: viewer.latest_service_status() is not None, DEADLINE_S)
+            st = viewer.latest_service_status()
+            assert st == dataclasses.replace(first, seq=0)
+            assert st.neighbours(3) == (2,)  # the follower-follower edge
+            key = viewer.keys.service_status
+            assert svc.tx_counters()[key].messages == 2  # one put, one query answer
+            held = dataclasses.replace(first, phase=ServicePhase.HELD, info=InfoPattern.LIMITED)
+            svc.publish_service_status(held)
+            assert poll_until(lambda: viewer.latest_service_status().seq == 1, DEADLINE_S)
+            assert viewer.latest_service_status().phase is ServicePhase.HELD
+            assert [m.seq for m in got] == [0, 1]
+            svc.session.put(key, b"MS\x01\x06garbage")
+            assert poll_until(lambda: viewer.rx_counters()[key].rejected == 1, DEADLINE_S)
+            assert viewer.latest_service_status().seq == 1
+            with pytest.raises(ValueError):
+                svc.publish_service_status("running")  # nothing sent
+            assert poll_until(lambda: (Role.SERVICE, 0) in viewer.alive(), DEADLINE_S)
+            token.undeclare()
+            assert poll_until(lambda: viewer.latest_service_status() is None, DEADLINE_S)
