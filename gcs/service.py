@@ -82,6 +82,7 @@ from gcs.metrics import compute_metrics, summary_ms, time_to_converge, write_met
 from gcs.runlog import RunLogWriter, make_row, read_run_log
 from gcs.service_setpoints import SetpointStream
 from gcs.service_commands import Action, ActionKind, CommandContext, Phase, decide
+from gcs.service_status import build_status, same_status
 from gcs.service_support import (FreshVerdict, advance_neighbour, freshness, neighbour_data, predict_leader_view,
                                  predict_translational_view, view_of, viewer_telemetry)
 from vehicles.dynamics import DynamicsModel
@@ -182,6 +183,8 @@ class FormationService:
         self._suffix = "" if set(self.hosted) == set(c.formation.agents) else \
             "-" + "-".join(str(a) for a in self.hosted)
         self.setpoints = SetpointStream(c.params, c.speedup_hint)
+        self._status_sent = None  # the last ServiceStatus put (viewers), and when (wall)
+        self._status_wall_s = -math.inf
 
     # ------------------------------------------------------------ set-up
     def _build_agents(self) -> None:
@@ -249,6 +252,7 @@ class FormationService:
         if self.leader_id in self.hosted:  # the leader's process serves the viewers' commands
             self.bus.serve_commands(self.handle_command)
             self.bus.declare_presence(Role.SERVICE, 0)
+            self._publish_status(force=True)
 
     # ------------------------------------------------------------ run
     def run(self) -> int:
@@ -668,6 +672,7 @@ class FormationService:
             n += 1
             if n % 5:
                 continue
+            self._publish_status()
             for s, link in list(self.links.items()):
                 snap = link.telemetry()
                 if snap is None or s not in self._ports:
@@ -681,6 +686,23 @@ class FormationService:
                         last.get("error_m"), last.get("target")))
                 except (RuntimeError, ValueError) as e:
                     log.debug("telemetry of %d not sent: %s", s, e)
+
+    def _publish_status(self, force: bool = False) -> None:
+        """The leader's process (the one viewers command) puts its ServiceStatus (phase, info,
+        speed-up, scenario, formation) when it changed, and at 1 Hz (docs/zenoh.md)."""
+        if self.leader_id not in self.hosted:
+            return
+        try:
+            link = self.links.get(self.leader_id)
+            snap = link.telemetry() if link is not None else None
+            st = build_status(self.phase, self.info, self.config.speedup_hint, self.config.scenario_name,
+                              self.formation, snap.t_sim_s if snap is not None else 0.0)
+            now = time.monotonic()
+            if force or not same_status(st, self._status_sent) or now - self._status_wall_s >= 1.0:
+                self.bus.publish_service_status(st)
+                self._status_sent, self._status_wall_s = st, now
+        except Exception as e:  # e.g. the bus closed at shutdown: viewers lose a status, not the flight
+            log.debug("service status not sent: %s", e)
 
     def _shutdown(self) -> None:
         c = self.config
