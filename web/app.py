@@ -8,6 +8,11 @@ after the swarm when "Follow swarm" is ticked (``web.camera``). Viser runs GUI c
 its thread pool, where commands are sent and their replies awaited. So a slow or stalled
 browser delays only the render thread, never a Zenoh callback and never a controller,
 which lives in another process and publishes whatever the viewer does.
+
+What the service is doing comes from its status (``mavswarm/<swarm>/service/status``,
+docs/zenoh.md): phase, info pattern, scenario, speed-up and the formation, whose edges the
+scene draws. Before any status has come (or after its service left) the viewer falls back
+to what telemetry and the state messages show.
 """
 
 from __future__ import annotations
@@ -99,7 +104,8 @@ class Viewer:
         self._bus = ZenohBus(self.bus_config, node_id=VIEWER_NODE_ID).open()
         try:
             self._bus.subscribe_telemetry(self._on_telemetry)
-            self._bus.subscribe_states(None)  # only to learn the info pattern being flown
+            self._bus.subscribe_states(None)  # the info pattern flown, while no status came
+            self._bus.subscribe_service_status()  # phase, info, scenario, speed-up, formation
             self._bus.watch_alive()
             self._server = viser.ViserServer(host=self.host, port=self._port,
                                              label="mavswarm", verbose=False)
@@ -182,8 +188,9 @@ class Viewer:
                 self.camera.enabled = bool(self.panel.follow.value)
                 now = time.monotonic()
                 dt, last_t = now - last_t, now
+                status = self._bus.latest_service_status()
                 with self._server.atomic():
-                    self.scene.update(telem, slow=slow)
+                    self.scene.update(telem, slow=slow, status=status)
                     if telem:
                         self.camera.update(np.array([m.p_enu_m for m in telem.values()]), dt)
                     if slow:
@@ -191,6 +198,7 @@ class Viewer:
                     if k % panel_every == 0:
                         alive = any(r is Role.SERVICE for r, _ in self._bus.alive())
                         self.panel.refresh(telem, dict(self._rx_wall_s), alive, time.monotonic())
+                        self.panel.observe_status(status)
                         self.panel.observe_info(self.info_flown())
                 self._frames += 1
                 self._fresh += fresh

@@ -22,6 +22,7 @@ import viser.uplot as uplot
 from gcs.links.codec import InfoPattern, Telemetry
 from gcs.links.command_codec import Command, ReplyStatus
 from gcs.links.keys import Role
+from gcs.links.status_codec import ServiceStatus
 from gcs.links.zenoh_bus import CommandTimeout, ZenohBus
 
 __all__ = ["ControlPanel", "ROTOR_LIMIT_RAD_S", "INFO_CHOICES", "INFO_UNKNOWN", "info_label"]
@@ -92,6 +93,8 @@ class ControlPanel:
         self._summary = gui.add_markdown("**Service:** waiting for telemetry")
         self._reply_md = gui.add_markdown("Last reply: none yet")
         self._info_seen: InfoPattern | None = None
+        self._svc_status: ServiceStatus | None = None  # the service's own word, once it spoke
+        self._speedup_seen: float | None = None
         self._state_md = gui.add_markdown(self._state_text())
         with gui.add_folder("View"):
             self.follow = gui.add_checkbox("Follow swarm", initial_value=True,
@@ -101,8 +104,8 @@ class ControlPanel:
             self._button("Arm all", Command.arm_all)
             self._alt = gui.add_number("Take-off altitude (m)", initial_value=2.0, min=0.1, max=100.0, step=0.1)
             self._button("Take off", lambda: Command.takeoff(float(self._alt.value)))
-            # The service publishes no scenario name: the box starts empty rather than show
-            # a guess (mavswarm demo/formation --scenario decides; SET_SCENARIO asks for one).
+            # The box is for SET_SCENARIO: the scenario flown is shown above, from the
+            # service's status (mavswarm demo/formation --scenario decides it).
             self._scenario = gui.add_text("Scenario", initial_value="")
             self._button("Set scenario", self._scenario_command)
             self._button("Start scenario", Command.start)
@@ -153,15 +156,39 @@ class ControlPanel:
             self._info.value = info_label(self._info_seen)  # refused or unanswered: undo
 
     def observe_info(self, info: InfoPattern | None) -> None:
-        """The pattern the agents' state messages show (None: no state messages). The
-        dropdown follows a change of it; a tab's own choice stands until the next change."""
+        """The pattern the agents' state messages show (None: no state messages); used
+        only while the service has published no status. The dropdown follows a change of
+        it; a tab's own choice stands until the next change."""
+        if self._svc_status is not None:
+            info = self._svc_status.info
         if info is self._info_seen:
             return
         self._info_seen = info
         self._info.value = info_label(info)
         self._state_md.content = self._state_text()
 
+    def observe_status(self, status: ServiceStatus | None) -> None:
+        """The service's status (None: none heard, or its service has gone): phase, info
+        pattern, scenario and speed-up shown from it; the speed-up box follows it."""
+        if status is self._svc_status:
+            return
+        self._svc_status = status
+        if status is not None:
+            if status.speedup != self._speedup_seen:
+                self._speedup_seen = status.speedup
+                self._speedup.value = status.speedup
+            if status.info is not self._info_seen:
+                self._info_seen = status.info
+                self._info.value = info_label(status.info)
+        self._state_md.content = self._state_text()
+
     def _state_text(self) -> str:
+        st = self._svc_status
+        if st is not None:
+            return (f"**Service phase:** {st.phase.name.lower()}  \n"
+                    f"**Info pattern flown:** {info_label(st.info)} (from the service)  \n"
+                    f"**Scenario:** {st.scenario or '(unnamed)'}  \n"
+                    f"**Speed-up:** {st.speedup:g}x")
         flown = ("unknown: no state messages yet (the service's default until a run step)"
                  if self._info_seen is None else
                  f"{info_label(self._info_seen)} (from the agents' state messages)")
@@ -181,7 +208,11 @@ class ControlPanel:
                 n.value = round(float(v), 3)
 
     def offset_estimate(self, sysid: int) -> np.ndarray | None:
-        """d_i as telemetry shows it: the follower's slot minus the leader's position."""
+        """d_i: the service's (its status), else as telemetry shows it: the follower's
+        slot minus the leader's position."""
+        st = self._svc_status
+        if st is not None and sysid in st.followers:
+            return np.array(st.slot(sysid))
         f = self._latest.get(sysid)
         leader = next((t for t in self._latest.values() if t.role is Role.LEADER), None)
         if f is None or leader is None or f.target_enu_m is None:

@@ -20,6 +20,7 @@ import viser
 
 from gcs.links.codec import Telemetry
 from gcs.links.keys import Role
+from gcs.links.status_codec import ServiceStatus
 
 __all__ = ["SwarmScene", "quad_mesh", "LEADER_RGB", "FOLLOWER_RGB"]
 
@@ -30,7 +31,8 @@ FOLLOWER_RGB = (50, 120, 230)
 NOSE_RGB = (255, 190, 40)  # rotor 1 (front), so heading is visible
 TARGET_RGB = (40, 190, 90)
 REFERENCE_RGB = (240, 150, 30)
-GRAPH_RGB = (120, 120, 120)
+GRAPH_RGB = (120, 120, 120)  # an edge's follower end (the agent that reads)
+GRAPH_TO_RGB = (225, 225, 225)  # its neighbour end (the agent read), so direction shows
 
 ARM_M = 0.30  # drawn arm length (centre to rotor), larger than life so a formation reads
 ROTOR_R_M = 0.11
@@ -123,6 +125,7 @@ class SwarmScene:
         self._targets_order: tuple[int, ...] = ()
         self.drag_enabled = False
         self._latest: dict[int, Telemetry] = {}
+        self.graph_edges: tuple[tuple[int, int], ...] = ()  # (follower, neighbour) drawn now
         sc = server.scene
         sc.set_up_direction("+z")
         server.initial_camera.position = (-5.0, -6.5, 5.0)  # south-west of the origin, above
@@ -135,8 +138,10 @@ class SwarmScene:
         sc.add_label("/world_axes/u", "Up (z)", position=(0, 0, 1.1))
 
     # ------------------------------------------------------------ per frame
-    def update(self, telem: dict[int, Telemetry], *, slow: bool) -> None:
-        """Draw ``telem`` (latest per sysid). ``slow`` frames also redraw trails and labels."""
+    def update(self, telem: dict[int, Telemetry], *, slow: bool,
+               status: ServiceStatus | None = None) -> None:
+        """Draw ``telem`` (latest per sysid). ``slow`` frames also redraw trails and labels.
+        ``status``: the service's, whose formation gives the neighbour graph."""
         self._latest = telem
         order = tuple(sorted(telem))
         if order != self._order:
@@ -156,7 +161,7 @@ class SwarmScene:
                 while len(tr) > self._trail_points:
                     tr.popleft()
         self._draw_targets(telem)
-        self._draw_graph(telem, order)
+        self._draw_graph(telem, order, status)
         if slow:
             self._draw_trails(order, telem)
             self._draw_labels(order, telem)
@@ -213,22 +218,32 @@ class SwarmScene:
             self._targets.batched_positions = np.array(
                 [telem[s].target_enu_m for s in ids], dtype=np.float32)
 
-    def _draw_graph(self, telem: dict[int, Telemetry], order: tuple[int, ...]) -> None:
-        """Neighbour edges: every follower reads the leader's state (the paper's graph
-        always contains follower -> leader); drawn leader-to-follower."""
-        leader = next((telem[s] for s in order if telem[s].role is Role.LEADER), None)
-        followers = [telem[s] for s in order if telem[s].role is Role.FOLLOWER]
-        if leader is None or not followers:
+    def _draw_graph(self, telem: dict[int, Telemetry], order: tuple[int, ...],
+                    status: ServiceStatus | None) -> None:
+        """Neighbour edges (follower, neighbour), each from the follower (dark end) to the
+        neighbour it reads (light end). With the service's status: every edge of its
+        formation whose two vehicles send telemetry, follower-follower ones included.
+        Without: follower -> leader for every follower (the one edge the paper's graph always
+        has), which is all that telemetry can tell."""
+        if status is not None:
+            edges = tuple(e for e in status.edges if e[0] in telem and e[1] in telem)
+        else:
+            leader = next((s for s in order if telem[s].role is Role.LEADER), None)
+            edges = () if leader is None else tuple(
+                (s, leader) for s in order if telem[s].role is Role.FOLLOWER)
+        self.graph_edges = edges
+        if not edges:
             if self._graph is not None:
                 self._graph.remove()
                 self._graph = None
             return
-        pts = np.array([[leader.p_enu_m, f.p_enu_m] for f in followers], dtype=np.float32)
+        pts = np.array([[telem[f].p_enu_m, telem[n].p_enu_m] for f, n in edges], dtype=np.float32)
         if self._graph is None or self._graph.points.shape != pts.shape:
             if self._graph is not None:
                 self._graph.remove()
+            rgb = np.broadcast_to(np.uint8([GRAPH_RGB, GRAPH_TO_RGB]), (len(edges), 2, 3))
             self._graph = self._server.scene.add_line_segments(
-                "/graph", pts, GRAPH_RGB, thickness=2.0, thickness_units="screen")
+                "/graph", pts, np.ascontiguousarray(rgb), thickness=2.0, thickness_units="screen")
         else:
             self._graph.points = pts
 

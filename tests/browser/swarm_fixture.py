@@ -4,7 +4,10 @@ vehicles (a leader flying a circle, followers in their slots) and serves real co
 This is not a mock of the formation service: it uses the real ``ZenohBus``, real payloads,
 real liveliness tokens and the real command queryable, and its handler accepts or refuses
 like a service does (a refusal carries the reason). It records every command it received,
-so a test checks on the service side what the browser sent.
+so a test checks on the service side what the browser sent. It also publishes a service
+status (``ServiceStatus``: phase, info pattern, speed-up, scenario ``SCENARIO``, formation
+with a follower-follower edge, follower 3 reading follower 2 as well as the leader) at
+start, on every change and at 1 Hz, as the formation service does.
 
 Run as a process (for the benchmark): ``python tests/browser/swarm_fixture.py --listen
 tcp/127.0.0.1:7460 --vehicles 50 --rate-hz 20``.
@@ -23,14 +26,22 @@ if __package__ in (None, ""):  # run as a script: make the repo importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from gcs.links.bus_config import BusConfig  # noqa: E402
-from gcs.links.codec import Failsafe, Telemetry, WireMode  # noqa: E402
+from gcs.links.codec import Failsafe, InfoPattern, Telemetry, WireMode  # noqa: E402
 from gcs.links.command_codec import Command, CommandCode, ReplyStatus  # noqa: E402
 from gcs.links.keys import Role  # noqa: E402
+from gcs.links.status_codec import ServicePhase, make_status  # noqa: E402
 from gcs.links.zenoh_bus import ZenohBus  # noqa: E402
 
-__all__ = ["SwarmFixture", "MAX_OFFSET_M"]
+__all__ = ["SwarmFixture", "MAX_OFFSET_M", "SCENARIO", "SPEEDUP"]
 
 MAX_OFFSET_M = 20.0
+SCENARIO = "fixture-circle"
+SPEEDUP = 1.5
+
+
+def _edges(n: int) -> list[tuple[int, int]]:
+    """Every follower reads the leader; follower 3 also reads follower 2."""
+    return [(i, 1) for i in range(2, n + 1)] + ([(3, 2)] if n >= 3 else [])
 
 
 def _slot(i: int) -> tuple[float, float, float]:
@@ -54,6 +65,10 @@ class SwarmFixture:
         self.alt_m = 0.0
         self.moving = False
         self.phase = 0.0
+        self.service_phase = ServicePhase.IDLE
+        self.info = InfoPattern.FULL
+        self._status_key: tuple | None = None
+        self._status_wall_s = -math.inf
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -90,6 +105,9 @@ class SwarmFixture:
             self.received.append(cmd)
             c = cmd.code
             ok, refused = ReplyStatus.ACCEPTED, ReplyStatus.REFUSED
+            if c is CommandCode.SET_INFO_PATTERN:
+                self.info = cmd.info
+                return ok, f"info pattern {cmd.info.name}"
             if c is CommandCode.ARM_ALL:
                 self.armed = True
                 return ok, f"{self.n} vehicles armed"
@@ -143,10 +161,30 @@ class SwarmFixture:
                 if self.moving:
                     self.phase += 0.3 * period
                 msgs = self._telemetry(t)
+                status = self._status_due(t)
             for m in msgs:
                 self.ports[m.sysid].publish_telemetry(m)
+            if status is not None:
+                self.bus.publish_service_status(status)
             next_t += period
             self._stop.wait(max(0.0, next_t - time.monotonic()))
+
+    def _status_due(self, t_s: float):
+        """The status to put now (a change, or 1 s since the last), else None. Lock held."""
+        if self.mode is WireMode.LAND:
+            ph = ServicePhase.LANDING
+        elif self.mode is WireMode.HOLD:
+            ph = ServicePhase.HELD
+        else:
+            ph = ServicePhase.RUNNING if self.moving else \
+                ServicePhase.ARMED if self.armed else ServicePhase.IDLE
+        self.service_phase = ph
+        key = (ph, self.info, tuple(sorted(self.offsets.items())))
+        now = time.monotonic()
+        if key == self._status_key and now - self._status_wall_s < 1.0:
+            return None
+        self._status_key, self._status_wall_s = key, now
+        return make_status(ph, self.info, SPEEDUP, SCENARIO, 1, self.offsets, _edges(self.n), t_sim_s=t_s)
 
     def _telemetry(self, t_s: float) -> list[Telemetry]:
         ph = self.phase

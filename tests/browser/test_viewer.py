@@ -23,7 +23,7 @@ from gcs.links.bus_config import BusConfig
 from gcs.links.codec import WireMode
 from gcs.links.command_codec import CommandCode
 from gcs.links.zenoh_bus import poll_until
-from tests.browser.swarm_fixture import SwarmFixture
+from tests.browser.swarm_fixture import SCENARIO, SPEEDUP, SwarmFixture
 
 CHROMIUM = "/usr/bin/chromium"
 REPO = Path(__file__).resolve().parents[2]
@@ -131,6 +131,13 @@ def test_page_shows_every_vehicle(viewer_url, browser):
     assert {"1", "2", "3"} <= ids
     assert "leader" in " ".join(rows) and "follower" in " ".join(rows)
     page.get_by_text("1 leader, 2 followers").wait_for()
+    # what the service says of itself (its status), not what telemetry suggests
+    page.get_by_text(f"Scenario: {SCENARIO}").wait_for()
+    page.get_by_text("Service phase: idle").wait_for()
+    page.get_by_text(f"Speed-up: {SPEEDUP:g}x").wait_for()
+    page.get_by_text("P2 full (from the service)").wait_for()
+    box = page.get_by_label("Speed-up", exact=True)
+    assert poll_until(lambda: box.input_value() == f"{SPEEDUP:g}", DEADLINE_S), box.input_value()
 
 
 def test_buttons_send_commands_and_state_follows(viewer_url, browser, swarm):
@@ -142,6 +149,7 @@ def test_buttons_send_commands_and_state_follows(viewer_url, browser, swarm):
     wait_for(swarm, CommandCode.START)
     # the table follows the telemetry: every vehicle shows OFFBOARD
     poll_until(lambda: page.locator("td", has_text="OFFBOARD").count() >= 3, DEADLINE_S)
+    page.get_by_text("Service phase: running").wait_for()
     assert page.locator("td", has_text="OFFBOARD").count() >= 3
     # let trails grow on the screen: the leader has flown part of its circle
     assert poll_until(lambda: swarm.phase > 0.6, DEADLINE_S)
@@ -211,6 +219,10 @@ def test_camera_follows_the_swarm_until_unticked(swarm, browser):
             cam = camera()
             return cam is not None and np.linalg.norm(cam.look_at - positions().mean(0)) < 0.2
 
+        # the neighbour graph is the service's formation, follower-follower edge included
+        assert poll_until(lambda: viewer.scene.graph_edges == ((2, 1), (3, 1), (3, 2)), DEADLINE_S), \
+            viewer.scene.graph_edges
+        assert viewer.scene._graph.points.shape == (3, 2, 3)
         assert poll_until(near_centroid, DEADLINE_S), \
             f"look_at {camera() and camera().look_at} never reached {positions().mean(0)}"
         cam = camera()

@@ -83,11 +83,13 @@ def test_viewer_shows_the_demo_and_its_refusals(demo_viewer_url, browser):  # no
     page.goto(demo_viewer_url)
     page.get_by_text(f"{N_VEHICLES} (1 leader, {N_VEHICLES - 1} followers)").wait_for()
     page.get_by_text("Service: alive").wait_for()
-    # the demo flies P2 (its --info default): the panel shows what the state messages carry
-    page.get_by_text("P2 full (from the agents' state messages)").wait_for()
+    # the demo flies P2 (its --info default) of the line scenario: the service's status says so
+    page.get_by_text("P2 full (from the service)").wait_for()
+    page.get_by_text("Scenario: line").wait_for()
+    page.get_by_text("Service phase:").first.wait_for()
     # Viser 1.1.1's text input is not tied to its label (the label's `for` names no element)
     box = page.locator("div:has(> div > p > label:text-is('Scenario')) input").first
-    assert box.input_value() == ""  # the service publishes no scenario: no guess shown
+    assert box.input_value() == ""  # the box is for SET_SCENARIO: shown above, not filled in
     box.fill("spiral")
     page.get_by_role("button", name="Set scenario").click()
     page.get_by_text("SET_SCENARIO refused").first.wait_for()
