@@ -257,6 +257,16 @@ def test_viewer_commands_over_zenoh_drive_the_service(tmp_path):
                 bus.watch_alive()
                 bus.subscribe_telemetry()
                 assert poll_until(lambda: (Role.SERVICE, 0) in bus.alive(), 90), svc.text()
+                # the service's status: answered at once by its queryable, then put on changes
+                from gcs.links.status_codec import ServicePhase
+                bus.subscribe_service_status()
+                assert poll_until(lambda: bus.latest_service_status() is not None, 30), svc.text()
+                st = bus.latest_service_status()
+                assert (st.phase, st.scenario, st.speedup, st.leader) == (ServicePhase.IDLE, "line", 2.0, 1)
+                assert st.followers == (2, 3) and all(st.neighbours(i) for i in st.followers)
+
+                def phase():
+                    return bus.latest_service_status().phase
 
                 def mode(s):
                     t = bus.latest_telemetry().get(s)
@@ -267,12 +277,18 @@ def test_viewer_commands_over_zenoh_drive_the_service(tmp_path):
                 assert not r.accepted and "not supported live" in r.message
                 r = bus.send_command(Command.set_offset(2, (2.0, 0.0, -5.0)), 5)
                 assert not r.accepted and "below the ground" in r.message
+                before = bus.latest_service_status().slot(2)
+                new = (before[0], before[1] + 1.0, before[2])
+                assert bus.send_command(Command.set_offset(2, new), 5).accepted  # the formation changes
+                assert poll_until(lambda: bus.latest_service_status().slot(2) == new, 30), svc.text()
                 assert bus.send_command(Command.start(), 5).accepted
+                assert poll_until(lambda: phase() is ServicePhase.RUNNING, 30), svc.text()
                 r = bus.send_command(Command.start(), 5)
                 assert not r.accepted and "RUNNING" in r.message
                 assert poll_until(lambda: mode(2) is WireMode.OFFBOARD and mode(1) is WireMode.OFFBOARD, 60), \
                     svc.text()
                 assert bus.send_command(Command.hold(), 5).accepted
+                assert poll_until(lambda: phase() is ServicePhase.HELD, 30), svc.text()
                 assert poll_until(lambda: mode(3) in (WireMode.HOLD, WireMode.ON_GROUND), 60), svc.text()
                 assert bus.send_command(Command.resume(), 5).accepted
                 assert poll_until(lambda: mode(3) is WireMode.OFFBOARD, 60), svc.text()
