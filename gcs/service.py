@@ -60,7 +60,7 @@ import threading
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
@@ -122,6 +122,8 @@ class ServiceConfig:
     speedup_hint: float = 1.0
     connect_timeout_s: float = 30.0
     fresh_timeout_s: float = 120.0  # wall: a leaderless process waits this long for fresh neighbour data
+    # SET_SCENARIO's lookup, injected (gcs may not import sitl): see gcs.service_commands.ScenarioResolver
+    scenario_resolver: Callable[[str], Any] | None = None
 
     def __post_init__(self) -> None:
         agents = tuple(self.formation.agents) if self.agents is None else tuple(int(a) for a in self.agents)
@@ -206,7 +208,8 @@ class FormationService:
             leader_z = float(snap.p_enu_m[2]) if snap is not None else math.nan
             on_ground = all((s := l.telemetry()) is not None and s.landed_state is LandedState.ON_GROUND
                             for l in self.links.values())
-            ctx = CommandContext(self.formation, self.info, leader_z, on_ground, tuple(self.followers))
+            ctx = CommandContext(self.formation, self.info, leader_z, on_ground, tuple(self.followers),
+                                 resolve=self.config.scenario_resolver)
             d = decide(self.phase, cmd, ctx)
             if d.accepted:
                 self.phase = d.phase
@@ -324,7 +327,6 @@ class FormationService:
         return self._leader_seen_alive and not alive
 
     def _loop(self) -> None:
-        n_steps = int(math.floor(self.config.duration_s / self.T + 1e-9)) + 1
         self._k_ref = 0  # scenario steps flown (the reference clock; paused while held)
         self._t_next: float | None = None
         while not self._stop.is_set():
@@ -348,7 +350,7 @@ class FormationService:
                     return
                 self._k_ref += 1
                 self._t_next += self.T
-                if self._k_ref >= n_steps:
+                if self._k_ref >= int(math.floor(self.config.duration_s / self.T + 1e-9)) + 1:  # SET_SCENARIO may change it
                     self._finish()
             elif self.phase is Phase.FINISHED and self.config.exit_when_done:
                 return
@@ -393,11 +395,27 @@ class FormationService:
                 self.formation = a.formation
                 for i, agent in self.followers.items():
                     agent.mpc.set_offsets(self.formation.offsets(i))
+            elif k is ActionKind.SET_SCENARIO:
+                self._set_scenario(a)
         except Exception as e:  # a refused MAVLink command: report, keep the service up
             log.error("action %s failed: %s", k.name, e)
             if k is ActionKind.START and self.config.autostart and self.config.exit_when_done:
                 self.exit_code = 1  # unattended: nobody would send START again; do not idle forever
                 self._stop.set()
+
+    def _set_scenario(self, a: Action) -> None:
+        """Not RUNNING (decide refuses it then): swap reference, formation and duration,
+        rebuild the agents on them, and restart the reference clock, so the next START/RESUME
+        flies the new scenario from its t = 0 from wherever the vehicles are now."""
+        kw = {"duration_s": a.duration_s} if a.duration_s is not None else {}
+        self.config = replace(self.config, reference=a.reference, formation=a.formation,
+                              scenario_name=a.scenario, **kw)
+        self.formation = a.formation
+        self._build_agents()
+        self._k_ref, self._t_next = 0, None
+        self._warm_up()  # the new P1's first (cold) solve, not on the first step
+        log.info("scenario %s set: %s, %d steps", a.scenario, type(a.reference).__name__,
+                 int(math.floor(self.config.duration_s / self.T + 1e-9)) + 1)
 
     def _enter_offboard(self, arm: bool) -> None:
         """Arm, stream the first step's setpoints, then switch to OFFBOARD (as PX4 requires).

@@ -17,6 +17,13 @@ HELD          the scenario is paused, every vehicle in HOLD (RESUME continues it
 FINISHED      the scenario ran for its duration; vehicles hold (or land)
 LANDING       LAND sent to every vehicle
 ============  =======================================================================
+
+SET_SCENARIO swaps the leader's reference and the formation while nothing runs (IDLE,
+ARMED, HELD, FINISHED; a FINISHED service becomes HELD, so RESUME flies the new one). The
+name is looked up by the injected ``CommandContext.resolve`` (``gcs`` may not import
+``sitl``; ``mavswarm formation`` passes one built on ``sitl.scenarios.resolve_scenario``),
+and the scenario is accepted only if its agents and leader are exactly this swarm's: the
+vehicles are already flying, a scenario cannot add, drop or re-role one.
 """
 
 from __future__ import annotations
@@ -24,16 +31,18 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass, field
-from typing import Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
 from gcs.control.follower_mpc import InfoPattern
 from gcs.control.formation import Formation
+from gcs.control.references import Reference
 from gcs.links.codec import InfoPattern as WireInfo
 from gcs.links.command_codec import Command, CommandCode, ReplyStatus
 
-__all__ = ["Phase", "ActionKind", "Action", "CommandContext", "Decision", "decide", "MIN_SLOT_GAP_M"]
+__all__ = ["Phase", "ActionKind", "Action", "CommandContext", "Decision", "decide", "MIN_SLOT_GAP_M",
+           "ScenarioResolver"]
 
 MIN_SLOT_GAP_M = 0.5  # a new slot closer than this to another agent's slot is refused
 
@@ -57,6 +66,12 @@ class ActionKind(enum.Enum):
     DISARM = "disarm"
     SET_INFO = "set_info"
     SET_FORMATION = "set_formation"
+    SET_SCENARIO = "set_scenario"
+
+
+# name -> (reference, formation[, duration_s]) or an object with .reference, .formation
+# (and optionally .duration_s), e.g. sitl.scenarios.Scenario; raises ValueError if unknown
+ScenarioResolver = Callable[[str], Any]
 
 
 @dataclass(frozen=True)
@@ -65,6 +80,9 @@ class Action:
     altitude_m: float | None = None
     info: InfoPattern | None = None
     formation: Formation | None = None
+    reference: Any = None  # a gcs.control.references.Reference (SET_SCENARIO)
+    scenario: str | None = None
+    duration_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -76,6 +94,7 @@ class CommandContext:
     leader_z_m: float  # the leader's height now (ENU), for the below-ground check
     all_on_ground: bool = True
     followers_here: tuple[int, ...] = field(default=())  # followers this service flies (all if empty)
+    resolve: ScenarioResolver | None = None  # SET_SCENARIO's name lookup (None: not configured)
 
 
 @dataclass(frozen=True)
@@ -108,6 +127,7 @@ _WHEN = {  # code -> phases in which it is accepted
     CommandCode.DISARM: {Phase.ARMED, Phase.FINISHED, Phase.LANDING, Phase.IDLE},
     CommandCode.SET_INFO_PATTERN: {Phase.IDLE, Phase.ARMED, Phase.HELD, Phase.FINISHED},
     CommandCode.SET_OFFSET: {Phase.IDLE, Phase.ARMED, Phase.RUNNING, Phase.HELD, Phase.FINISHED},
+    CommandCode.SET_SCENARIO: {Phase.IDLE, Phase.ARMED, Phase.HELD, Phase.FINISHED},
 }
 
 
@@ -117,8 +137,8 @@ def decide(phase: Phase, cmd: Command, ctx: CommandContext) -> Decision:
     if code is CommandCode.SET_SPEEDUP:
         return _refuse(phase, "SET_SPEEDUP is not supported live: the vehicles' simulated clock "
                               "runs at the speed-up they were launched with (restart with --speedup)")
-    if code is CommandCode.SET_SCENARIO:
-        return _refuse(phase, "SET_SCENARIO is not supported live: restart the service with --scenario")
+    if code is CommandCode.SET_SCENARIO and phase is Phase.RUNNING:
+        return _refuse(phase, "SET_SCENARIO refused while RUNNING: HOLD first, then SET_SCENARIO and RESUME")
     allowed = _WHEN.get(code)
     if allowed is None:
         return _refuse(phase, f"unsupported command {code.name}")
@@ -148,7 +168,53 @@ def decide(phase: Phase, cmd: Command, ctx: CommandContext) -> Decision:
         return _accept(phase, f"information pattern {info.value} "
                               f"(P{2 if info is InfoPattern.FULL else 3}) from the next run step",
                        Action(ActionKind.SET_INFO, info=info))
+    if code is CommandCode.SET_SCENARIO:
+        return _set_scenario(phase, cmd, ctx)
     return _set_offset(phase, cmd, ctx)
+
+
+def _unpack(found: Any) -> tuple[Any, Formation, float | None]:
+    if isinstance(found, tuple) and len(found) in (2, 3):
+        return found[0], found[1], (float(found[2]) if len(found) == 3 else None)
+    dur = getattr(found, "duration_s", None)
+    return found.reference, found.formation, (float(dur) if dur is not None else None)
+
+
+def _set_scenario(phase: Phase, cmd: Command, ctx: CommandContext) -> Decision:
+    """Look the scenario up and accept it only for exactly this swarm's agents and leader."""
+    name = cmd.scenario
+    if ctx.resolve is None:
+        return _refuse(phase, "SET_SCENARIO: this service was started without a scenario resolver "
+                              "(restart it with --scenario)")
+    f = ctx.formation
+    if ctx.followers_here and set(ctx.followers_here) != set(f.followers):
+        return _refuse(phase, f"SET_SCENARIO refused: this process flies followers {sorted(ctx.followers_here)} "
+                              f"of {list(f.followers)}; the others' processes would keep the old formation")
+    try:
+        reference, formation, duration_s = _unpack(ctx.resolve(name))
+    except (ValueError, AttributeError, TypeError) as e:
+        return _refuse(phase, f"SET_SCENARIO refused: {e}")
+    if not isinstance(formation, Formation) or not isinstance(reference, Reference):
+        return _refuse(phase, f"SET_SCENARIO refused: scenario {name} gave no reference and formation")
+    have, want = sorted(formation.agents), sorted(f.agents)
+    if have != want:
+        return _refuse(phase, f"SET_SCENARIO refused: scenario {name} has agents {have}, this swarm flies {want}")
+    if formation.leader != f.leader:
+        return _refuse(phase, f"SET_SCENARIO refused: scenario {name}'s leader is {formation.leader}, "
+                              f"this swarm's is {f.leader}")
+    if duration_s is not None and not (math.isfinite(duration_s) and duration_s > 0):
+        return _refuse(phase, f"SET_SCENARIO refused: scenario {name} has duration {duration_s} s")
+    changed = [f"reference {type(reference).__name__}"]
+    moved = [i for i in formation.followers if not np.allclose(formation.slot(i), f.slot(i))]
+    changed.append(f"slots of followers {moved} changed" if moved else "slots unchanged")
+    if duration_s is not None:
+        changed.append(f"duration {duration_s:g} s")
+    nxt = Phase.HELD if phase is Phase.FINISHED else phase
+    go = "RESUME" if nxt is Phase.HELD else "START"
+    return _accept(nxt, f"scenario {name}: {', '.join(changed)}; {go} flies it from its t = 0 "
+                        f"from where the vehicles are",
+                   Action(ActionKind.SET_SCENARIO, formation=formation, reference=reference, scenario=name,
+                          duration_s=duration_s))
 
 
 def _set_offset(phase: Phase, cmd: Command, ctx: CommandContext) -> Decision:

@@ -21,7 +21,7 @@ from gcs.service import FormationService, ServiceConfig
 from sitl.ports import vehicle_port
 from sitl.scenarios import Scenario, resolve_scenario
 
-__all__ = ["run", "scenario_from_args", "bus_from_args", "config_from_args", "free_tcp_port", "run_service"]
+__all__ = ["run", "scenario_from_args", "scenario_resolver", "bus_from_args", "config_from_args", "free_tcp_port", "run_service"]
 
 log = logging.getLogger(__name__)
 
@@ -35,6 +35,13 @@ def free_tcp_port() -> int:
 def scenario_from_args(args: argparse.Namespace) -> Scenario:
     sc = resolve_scenario(args.scenario)
     return sc.with_followers(args.followers) if getattr(args, "followers", None) else sc
+
+
+def scenario_resolver(args: argparse.Namespace):
+    """SET_SCENARIO's lookup for the service: a name as ``--scenario`` takes it, with the same
+    ``--followers`` (so the swarm's agents match); raises ValueError for an unknown name."""
+    followers = getattr(args, "followers", None)
+    return lambda name: scenario_from_args(argparse.Namespace(scenario=name, followers=followers))
 
 
 def bus_from_args(args: argparse.Namespace, default_listen_port: int | None) -> BusConfig:
@@ -56,7 +63,7 @@ def config_from_args(args: argparse.Namespace, scenario: Scenario, bus: BusConfi
         log_dir=Path(args.log_dir) if args.log_dir else None,
         land_at_end=args.land_at_end, land_on_exit=not getattr(args, "hold_on_exit", False),
         compensate_latency=not getattr(args, "no_latency_compensation", False),
-        speedup_hint=args.speedup, **kw)
+        speedup_hint=args.speedup, **{"scenario_resolver": scenario_resolver(args), **kw})
 
 
 def run_service(service: FormationService) -> int:

@@ -54,10 +54,9 @@ def test_disarm_in_the_air_is_refused():
     assert not d.accepted and "in the air" in d.message
 
 
-def test_set_speedup_and_scenario_are_refused_with_a_reason():
-    for cmd in (Command.set_speedup(2.0), Command.set_scenario("spiral")):
-        d = decide(Phase.IDLE, cmd, ctx())
-        assert not d.accepted and "not supported live" in d.message
+def test_set_speedup_is_refused_with_a_reason():
+    d = decide(Phase.IDLE, Command.set_speedup(2.0), ctx())
+    assert not d.accepted and "not supported live" in d.message
 
 
 def test_set_info_pattern_maps_the_wire_enum():
@@ -99,3 +98,69 @@ def test_set_offset_that_conflicts_with_dependants_is_refused():
         pytest.skip("this V has no follower depending on another")
     d = decide(Phase.RUNNING, Command.set_offset(j, tuple(f.slot(j) + [0.0, 0.0, 1.5])), ctx(f))
     assert not d.accepted and "conflicting offsets" in d.message
+
+
+# ---------------------------------------------------------------- SET_SCENARIO
+def _with_resolver(resolve, formation=None, followers_here=()):
+    return CommandContext(formation or paper_formation(), InfoPattern.FULL, 2.0, True, followers_here, resolve)
+
+
+def _resolve(name):
+    from sitl.scenarios import resolve_scenario
+    return resolve_scenario(name)
+
+
+@pytest.mark.parametrize("phase, next_phase", [
+    (Phase.IDLE, Phase.IDLE), (Phase.ARMED, Phase.ARMED), (Phase.HELD, Phase.HELD),
+    (Phase.FINISHED, Phase.HELD),  # vehicles hold already: RESUME flies the new scenario
+])
+def test_set_scenario_accepted_when_not_running(phase, next_phase):
+    from gcs.control.references import SpiralReference
+    d = decide(phase, Command.set_scenario("spiral"), _with_resolver(_resolve))
+    assert d.accepted, d.message
+    assert d.phase is next_phase and d.action.kind is ActionKind.SET_SCENARIO
+    assert isinstance(d.action.reference, SpiralReference) and d.action.scenario == "spiral"
+    assert d.action.formation.agents == paper_formation().agents and d.action.duration_s == 40.0
+    assert "spiral" in d.message and "SpiralReference" in d.message
+
+
+def test_set_scenario_refused_while_running():
+    d = decide(Phase.RUNNING, Command.set_scenario("spiral"), _with_resolver(_resolve))
+    assert not d.accepted and d.action is None and d.phase is Phase.RUNNING
+    assert "RUNNING" in d.message and "HOLD" in d.message
+
+
+@pytest.mark.parametrize("phase", [Phase.LANDING])
+def test_set_scenario_refused_while_landing(phase):
+    d = decide(phase, Command.set_scenario("spiral"), _with_resolver(_resolve))
+    assert not d.accepted and "LANDING" in d.message
+
+
+def test_set_scenario_refused_for_other_agents():
+    five = v_formation(4)  # this swarm flies 1..5; the paper's spiral has 1..3
+    d = decide(Phase.HELD, Command.set_scenario("spiral"), _with_resolver(_resolve, five))
+    assert not d.accepted and d.action is None
+    assert d.message.endswith(f"scenario spiral has agents [1, 2, 3], this swarm flies {sorted(five.agents)}")
+
+
+def test_set_scenario_refused_unknown_name_and_without_resolver():
+    d = decide(Phase.HELD, Command.set_scenario("nosuch"), _with_resolver(_resolve))
+    assert not d.accepted and "unknown scenario 'nosuch'" in d.message
+    d = decide(Phase.HELD, Command.set_scenario("spiral"), ctx())
+    assert not d.accepted and "resolver" in d.message
+
+
+def test_set_scenario_takes_a_tuple_and_reports_moved_slots():
+    from gcs.control.references import LineReference
+    f = paper_formation()
+    moved = f.with_offsets(2, {1: (3.0, 0.0, 2.0)})
+    d = decide(Phase.IDLE, Command.set_scenario("mine"), _with_resolver(lambda n: (LineReference(), moved)))
+    assert d.accepted and d.action.formation is moved and d.action.duration_s is None
+    assert "followers [2]" in d.message
+    d = decide(Phase.IDLE, Command.set_scenario("bad"), _with_resolver(lambda n: (None, moved)))
+    assert not d.accepted
+
+
+def test_set_scenario_refused_when_followers_live_elsewhere():
+    d = decide(Phase.HELD, Command.set_scenario("spiral"), _with_resolver(_resolve, followers_here=(2,)))
+    assert not d.accepted and "would keep the old formation" in d.message
