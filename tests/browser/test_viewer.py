@@ -222,7 +222,8 @@ def test_camera_follows_the_swarm_until_unticked(swarm, browser):
         # the neighbour graph is the service's formation, follower-follower edge included
         assert poll_until(lambda: viewer.scene.graph_edges == ((2, 1), (3, 1), (3, 2)), DEADLINE_S), \
             viewer.scene.graph_edges
-        assert viewer.scene._graph.points.shape == (3, 2, 3)
+        drawn = lambda: viewer.scene._graph is not None and viewer.scene._graph.points.shape == (3, 2, 3)  # noqa: E731
+        assert poll_until(drawn, DEADLINE_S)  # the render thread draws right after choosing
         assert poll_until(near_centroid, DEADLINE_S), \
             f"look_at {camera() and camera().look_at} never reached {positions().mean(0)}"
         cam = camera()
