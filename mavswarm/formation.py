@@ -8,6 +8,7 @@ make the service land (or hold) its vehicles and stop, and runs it.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import signal
 import socket
@@ -39,9 +40,14 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
 
 def scenario_resolver(args: argparse.Namespace):
     """SET_SCENARIO's lookup for the service: a name as ``--scenario`` takes it, with the same
-    ``--followers`` (so the swarm's agents match); raises ValueError for an unknown name."""
-    followers = getattr(args, "followers", None)
-    return lambda name: scenario_from_args(argparse.Namespace(scenario=name, followers=followers))
+    ``--followers`` (so the swarm's agents match) and ``--duration`` if given (else the new
+    scenario's own); raises ValueError for an unknown name."""
+    followers, duration = getattr(args, "followers", None), getattr(args, "duration", None)
+
+    def resolve(name: str) -> Scenario:
+        sc = scenario_from_args(argparse.Namespace(scenario=name, followers=followers))
+        return dataclasses.replace(sc, duration_s=duration) if duration else sc
+    return resolve
 
 
 def bus_from_args(args: argparse.Namespace, default_listen_port: int | None) -> BusConfig:

@@ -20,6 +20,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import psutil
 import pytest
 
@@ -363,3 +364,89 @@ def test_spread_swarm_one_process_per_agent_reaches_formation(tmp_path):
         assert m["leader"] is None and [f["sysid"] for f in m["followers"]] == [s]
         assert m["followers"][0]["formation_error_final_m"] < 0.5, (s, m["followers"][0])
         assert m["control_steps"] >= 30 and m["held_followers"] == [], m
+
+
+def _service_with_viewer_bus(tmp_path, extra: list[str]):
+    """A swarm of Example One at speed-up 2, ``mavswarm formation`` on it with ``extra``
+    flags, and a viewer's Zenoh bus that sees the service alive: yields (svc, bus, log dir)."""
+    from gcs.links.bus_config import BusConfig
+    from gcs.links.keys import Role
+    from gcs.links.zenoh_bus import ZenohBus, poll_until
+
+    sc = builtin_scenario("line")
+    base, zport, out = free_base_port(3), free_tcp_port(), tmp_path / "run"
+    with Swarm(SwarmConfig(starts=sc.starts, base_port=base, speedup=2.0, log_dir=tmp_path / "v")) as swarm:
+        swarm.wait_ready(60)
+        svc = Proc(["formation", f"--zenoh-listen=tcp/127.0.0.1:{zport}", "--speedup=2", f"--base-port={base}",
+                    f"--log-dir={out}", "--log-level=INFO", *extra], tmp_path / "service.log")
+        try:
+            with ZenohBus(BusConfig.loopback("default", None, [zport]), node_id=9) as bus:
+                bus.watch_alive()
+                bus.subscribe_telemetry()
+                assert poll_until(lambda: (Role.SERVICE, 0) in bus.alive(), 90), svc.text()
+                yield svc, bus, out
+        finally:
+            svc.stop()
+
+
+def test_set_offset_over_zenoh_moves_the_follower_to_its_new_slot(tmp_path):
+    """Example One live for 12 s; follower 2's slot is moved to d = (3, 0, 2) m early on:
+    the run log's error of follower 2 (measured from leader + its slot now) falls under
+    0.1 m, and its target is the leader plus the NEW slot."""
+    from gcs.links.command_codec import Command
+
+    gen = _service_with_viewer_bus(tmp_path, ["--duration=12"])
+    svc, bus, out = next(gen)
+    try:
+        assert poll_until_rows(out / "run.csv", 10, svc), svc.text()  # running: slots move under way
+        r = bus.send_command(Command.set_offset(2, (3.0, 0.0, 2.0)), 5)
+        assert r.accepted, r.message
+        svc.p.wait(120)
+    finally:
+        gen.close()
+    assert svc.p.returncode == 0, svc.text()
+    log = read_run_log(out / "run.csv")
+    f2, lead = log.vehicles[2], log.vehicles[1]
+    n = min(len(f2["t_s"]), len(lead["t_s"]))
+    slot = [f2[f"target_{a}_m"][n - 1] - lead[f"{a}_m"][n - 1] for a in "xyz"]
+    assert slot == pytest.approx([3.0, 0.0, 2.0], abs=1e-6), slot  # the error is from the new slot
+    assert float(f2["error_m"][-1]) < 0.1, f2["error_m"][-20:]
+    assert max(f2["error_m"][n // 2:]) > float(f2["error_m"][-1])  # it moved there, not already there
+
+
+def poll_until_rows(path: Path, n: int, proc: Proc) -> bool:
+    return poll(lambda: rows(path) >= n, 90, proc)
+
+
+def test_set_scenario_while_held_flies_the_new_scenario_from_its_start(tmp_path):
+    """Line for a few seconds, HOLD, SET_SCENARIO spiral (refused while RUNNING, accepted
+    held), RESUME: the run log restarts at t = 0 on the spiral and the leader's tracking
+    error of it falls."""
+    from gcs.links.command_codec import Command
+
+    gen = _service_with_viewer_bus(tmp_path, ["--wait-start", "--duration=20"])
+    svc, bus, out = next(gen)
+    try:
+        assert bus.send_command(Command.start(), 5).accepted
+        assert poll_until_rows(out / "run.csv", 3 * 12, svc), svc.text()  # ~3.6 s of line (T = 0.3 s, 3 rows a step)
+        r = bus.send_command(Command.set_scenario("spiral"), 5)
+        assert not r.accepted and "RUNNING" in r.message, r.message
+        assert bus.send_command(Command.hold(), 5).accepted
+        r = bus.send_command(Command.set_scenario("nosuch"), 5)
+        assert not r.accepted and "unknown scenario" in r.message, r.message
+        r = bus.send_command(Command.set_scenario("spiral"), 5)
+        assert r.accepted and "SpiralReference" in r.message and "RESUME" in r.message, r.message
+        held_rows = rows(out / "run.csv")
+        assert bus.send_command(Command.resume(), 5).accepted
+        # 20 s of spiral (67 steps of T = 0.3 s, 3 rows a step): then FINISHED, held
+        assert poll(lambda: rows(out / "run.csv") >= held_rows + 3 * 67, 120, svc), svc.text()
+        assert poll(lambda: "scenario done" in svc.text(), 30, svc), svc.text()
+    finally:
+        gen.close()
+    lead = read_run_log(out / "run.csv").vehicles[1]
+    t, err = np.asarray(lead["t_s"]), np.asarray(lead["error_m"])
+    back = int(np.flatnonzero(np.diff(t) < 0)[0]) + 1  # the spiral's t = 0
+    assert t[back] == pytest.approx(0.0, abs=1e-9) and len(t) - back >= 60
+    spiral = err[back:]
+    assert float(spiral[-1]) < 0.5 and float(spiral[-1]) < 0.25 * float(np.max(spiral[:20])), spiral[::5]
+    assert float(lead["target_x_m"][back]) == pytest.approx(10.0, abs=0.3)  # eq. (28) at t = 0: (10, 0, 0)
