@@ -17,6 +17,15 @@ Commands follow MAVLink's command protocol: COMMAND_LONG, wait for the COMMAND_A
 same command id, resend with ``confirmation`` + 1 on timeout; MAV_RESULT_IN_PROGRESS stops
 the resending and extends the wait. Every wait gives up with ``LinkLost`` as soon as a
 connected vehicle falls silent, rather than waiting forever.
+
+Receiving is the link's main cost (pymavlink decodes in pure Python, ~85 us a message, and a
+vehicle streams ~180 a second), so the receive thread reads each frame's system and message
+id from its header (``gcs.links.mavlink_peek``) and decodes only what the link uses: never
+``SKIPPED_MSG_IDS``, ATTITUDE once a valid ATTITUDE_QUATERNION has arrived (the same attitude
+and stamp, and the snapshot prefers the quaternion), GLOBAL_POSITION_INT once the home
+altitude is known (its only use), nor frames of another system id (dropped anyway). The
+vehicle's streams are left as they are: SET_MESSAGE_INTERVAL would change them for every
+ground station on the vehicle. ``packet_hook`` still sees every packet raw (the .tlog).
 """
 
 from __future__ import annotations
@@ -40,6 +49,7 @@ from gcs.links.mavlink_types import (  # noqa: E402
     CommandAck, CommandRejected, CommandTimeout, LinkClosed, LinkConfig, LinkError, LinkLost, LinkTimeout,
     enum_name, is_real, text_of,
 )
+from gcs.links.mavlink_peek import split_frames  # noqa: E402
 from gcs.links.mavlink_telemetry import (  # noqa: E402
     FlightMode, LandedState, SimClockEstimator, TelemetryStore, VehicleTelemetry, parse_flight_mode, px4_main_sub,
 )
@@ -56,6 +66,10 @@ log = logging.getLogger(__name__)
 _FORCE_DISARM_MAGIC = 21196.0  # MAV_CMD_COMPONENT_ARM_DISARM param2 that overrides checks
 _MAX_PACKET = 2048
 
+#: Message ids the link never decodes: nothing in the link or its telemetry reads them
+#: (``last_message`` of these stays None; ``skipped_counts`` counts them).
+SKIPPED_MSG_IDS: frozenset[int] = frozenset({mav.MAVLINK_MSG_ID_SYSTEM_TIME})
+
 
 class MavlinkLink:
     """The service's end of one vehicle's MAVLink link. Use as a context manager."""
@@ -63,7 +77,11 @@ class MavlinkLink:
     def __init__(self, sysid: int, port: int, *, host: str = "127.0.0.1", bind_host: str = "127.0.0.1",
                  config: LinkConfig = LinkConfig(),
                  params: QuadParams = PAPER_QUAD,
-                 on_connection_change: Callable[[int, bool], None] | None = None) -> None:
+                 on_connection_change: Callable[[int, bool], None] | None = None,
+                 packet_hook: Callable[[bytes, bool], None] | None = None) -> None:
+        """``packet_hook(packet, received)`` gets every raw packet the link sends (False) and every
+        one from the vehicle's address (True), decoded or skipped, on the sending/receiving
+        thread; it must be quick and must not raise (a .tlog writer, say)."""
         if isinstance(sysid, bool) or not isinstance(sysid, int) or not 1 <= sysid <= 255:
             raise ValueError(f"vehicle system id must be an integer in 1..255, got {sysid!r}")
         if isinstance(port, bool) or not isinstance(port, int) or not 1 <= port <= 65535:
@@ -73,6 +91,8 @@ class MavlinkLink:
         self.sysid, self.config, self.params = sysid, config, params
         self._vehicle_addr = (socket.gethostbyname(host), port)
         self._on_change = on_connection_change
+        self._packet_hook = packet_hook
+        self._skip_ids: set[int] = set(SKIPPED_MSG_IDS)  # grows by ATTITUDE / GLOBAL_POSITION_INT
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.bind((bind_host, 0))  # port 0: the OS picks a free one; the vehicle learns it
         self._sock.setblocking(False)
@@ -91,7 +111,8 @@ class MavlinkLink:
         self._last_hb_wall_s = -math.inf
         self._closed = False
         self.tx_counts: dict[str, int] = {}
-        self.rx_counts: dict[str, int] = {}
+        self.rx_counts: dict[str, int] = {}  # decoded messages of our vehicle, by name
+        self.skipped_counts: dict[str, int] = {}  # our vehicle's frames left undecoded, by name
         self.command_retries = 0
         self.statustexts: deque[tuple[float, int, str]] = deque(maxlen=50)  # (wall s, MAV_SEVERITY, text)
         self._latest: dict[str, mav.MAVLink_message] = {}
@@ -333,6 +354,8 @@ class MavlinkLink:
             self._sock.sendto(buf, self._vehicle_addr)
         except OSError as e:  # e.g. closed socket; the vehicle is simply not reached
             log.debug("vehicle %d: send %s failed: %s", self.sysid, name, e)
+        if self._packet_hook is not None:
+            self._packet_hook(bytes(buf), False)
 
     def _check_usable(self, lost_raises: bool) -> None:
         """Raise if a waiter should give up (call with self._cond held)."""
@@ -393,8 +416,25 @@ class MavlinkLink:
             if addr != self._vehicle_addr or not data:
                 continue
             now = time.monotonic()
-            for msg in self._rx.parse_buffer(data) or []:
-                self._handle(msg, now)
+            frames = split_frames(data)
+            if frames is None:  # not whole MAVLink frames: pymavlink sorts it out, as always
+                for msg in self._rx.parse_buffer(data) or []:
+                    if self._packet_hook is not None and msg.get_type() != "BAD_DATA":
+                        self._packet_hook(bytes(msg.get_msgbuf()), True)
+                    self._handle(msg, now)
+                continue
+            for f in frames:
+                packet = data if len(frames) == 1 else data[f.start:f.end]
+                if self._packet_hook is not None:
+                    self._packet_hook(packet, True)
+                if f.sysid != self.sysid:  # _handle would drop it
+                    continue
+                if f.msgid in self._skip_ids:
+                    name = mav.mavlink_map[f.msgid].msgname
+                    self.skipped_counts[name] = self.skipped_counts.get(name, 0) + 1
+                    continue
+                for msg in self._rx.parse_buffer(packet) or []:
+                    self._handle(msg, now)
 
     def _handle(self, msg: mav.MAVLink_message, now: float) -> None:
         name = msg.get_type()
@@ -408,6 +448,8 @@ class MavlinkLink:
                     return
                 self._last_hb_wall_s = now
                 became_connected = not self._connected
+                if became_connected:  # (again): decode everything until redundancy is seen anew
+                    self._skip_ids = set(SKIPPED_MSG_IDS)
                 self._connected = self._ever_connected = True
             if name == "COMMAND_ACK":
                 if msg.target_system in (0, self.config.own_sysid):
@@ -417,8 +459,13 @@ class MavlinkLink:
             elif name == "STATUSTEXT":
                 self.statustexts.append((now, int(msg.severity), text_of(msg.text)))
             self._latest[name] = msg
-            if self._telemetry.update(msg, now) and name == "LOCAL_POSITION_NED":
+            advanced = self._telemetry.update(msg, now)
+            if advanced and name == "LOCAL_POSITION_NED":
                 self._clock.add_stamp(now, msg.time_boot_ms / 1000.0)
+            elif advanced and name == "ATTITUDE_QUATERNION":  # a valid one: ATTITUDE is redundant
+                self._skip_ids.add(mav.MAVLINK_MSG_ID_ATTITUDE)
+            elif name in ("HOME_POSITION", "GLOBAL_POSITION_INT") and self._telemetry.home_amsl_m is not None:
+                self._skip_ids.add(mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT)
             self._cond.notify_all()
         if name == "STATUSTEXT":
             level = logging.WARNING if msg.severity <= mav.MAV_SEVERITY_WARNING else logging.INFO

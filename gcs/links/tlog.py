@@ -8,8 +8,9 @@ interrupted run keeps everything up to its last packet.
 
 :class:`RecordingLink` is a :class:`~gcs.links.mavlink_link.MavlinkLink` that also writes
 every packet it accepts from its vehicle and every packet it sends into a :class:`TlogWriter`.
-It hooks the link's two packet paths (``_handle`` for received, ``_send`` for sent) instead of
-editing the link, so the link module stays about sockets and the command protocol.
+It uses the link's ``packet_hook``, which sees every packet raw in both directions, also
+the received ones the link skips without decoding (ATTITUDE, SYSTEM_TIME, ...), so the log
+keeps every stream the vehicle sent.
 """
 
 from __future__ import annotations
@@ -61,17 +62,13 @@ class RecordingLink(MavlinkLink):
     """A MavlinkLink that records both directions into ``tlog`` (closed with the link)."""
 
     def __init__(self, *args, tlog: TlogWriter, **kwargs) -> None:
-        self._tlog = tlog  # before the base starts its thread (which sends at once)
-        super().__init__(*args, **kwargs)
+        if "packet_hook" in kwargs:
+            raise ValueError("RecordingLink takes no packet_hook: it uses the hook for its .tlog")
+        self._tlog = tlog
+        super().__init__(*args, packet_hook=self._record, **kwargs)  # hooked before the thread starts
 
-    def _send(self, msg) -> None:  # type: ignore[override]
-        super()._send(msg)
-        self._tlog.write(msg.get_msgbuf())
-
-    def _handle(self, msg, now: float) -> None:  # type: ignore[override]
-        if msg.get_type() != "BAD_DATA":
-            self._tlog.write(msg.get_msgbuf())
-        super()._handle(msg, now)
+    def _record(self, packet: bytes, received: bool) -> None:
+        self._tlog.write(packet)
 
     def close(self) -> None:
         super().close()

@@ -308,3 +308,28 @@ def test_timesync_gives_a_finite_rtt_and_a_sim_clock_estimate():
         # The estimate is "now", the telemetry a moment ago: est >= its stamp, within a generous bound.
         assert est is not None and tel.t_sim_s - 0.1 <= est <= tel.t_sim_s + 2.0
         assert link.sim_rate == pytest.approx(4.0, rel=0.05)
+
+
+def test_redundant_streams_are_not_decoded_but_still_recorded(tmp_path):
+    """ATTITUDE (after ATTITUDE_QUATERNION), GLOBAL_POSITION_INT (after home), SYSTEM_TIME: skipped, yet in the .tlog."""
+    from pymavlink import mavutil
+
+    from gcs.links.tlog import RecordingLink, TlogWriter
+
+    skipped = ("ATTITUDE", "GLOBAL_POSITION_INT", "SYSTEM_TIME")
+    path = tmp_path / "vehicle-11.tlog"
+    with VehicleProc(sysid=11, speedup=4) as v, RecordingLink(11, v.port, tlog=TlogWriter(path)) as link:
+        link.wait_connected(READY_S)
+        _wait_for(lambda _tel: all(link.skipped_counts.get(n, 0) >= 3 for n in skipped), "skipped streams", link=link)
+        tel = link.wait_telemetry_after(-math.inf, WAIT_S)
+        assert tel.home_amsl_m is not None
+        assert link.rx_counts["ATTITUDE_QUATERNION"] > 3 * link.rx_counts.get("ATTITUDE", 0)
+        assert link.rx_counts.get("SYSTEM_TIME", 0) == 0
+    counted = {n: link.rx_counts.get(n, 0) + link.skipped_counts.get(n, 0) for n in skipped}
+    conn = mavutil.mavlink_connection(str(path), dialect="common")
+    recorded: dict[str, int] = {}
+    while (m := conn.recv_match()) is not None:
+        if m.get_srcSystem() == 11:
+            recorded[m.get_type()] = recorded.get(m.get_type(), 0) + 1
+    for n in skipped:
+        assert recorded.get(n, 0) >= counted[n] >= 3, (n, recorded, counted)
