@@ -93,4 +93,4 @@ def test_viewer_shows_the_demo_and_its_refusals(demo_viewer_url, browser):  # no
     box.fill("spiral")
     page.get_by_role("button", name="Set scenario").click()
     page.get_by_text("SET_SCENARIO refused").first.wait_for()
-    page.get_by_text("not supported live").first.wait_for()
+    page.get_by_text("HOLD first").first.wait_for()  # the demo is RUNNING: pause, then switch
