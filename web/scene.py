@@ -1,4 +1,5 @@
-"""The 3D scene of the viewer: quadrotors, trails, target slots, the neighbour graph.
+"""The 3D scene of the viewer: quadrotors, trails, the leader's reference trajectory, target
+slots, the neighbour graph.
 
 Everything here is drawn from telemetry snapshots handed in by the render thread
 (``web.app``); nothing reads the bus. Vehicles are drawn as *batched* meshes (one message
@@ -37,6 +38,7 @@ GRAPH_TO_RGB = (225, 225, 225)  # its neighbour end (the agent read), so directi
 ARM_M = 0.30  # drawn arm length (centre to rotor), larger than life so a formation reads
 ROTOR_R_M = 0.11
 _MIN_TRAIL_STEP_M = 0.03
+_REFERENCE_POINTS = 2000  # the leader's reference trajectory kept so far (2000 x >= 3 cm)
 
 
 def _box(centre, half) -> tuple[np.ndarray, np.ndarray]:
@@ -89,6 +91,7 @@ class _Track:
     """What the scene remembers of one vehicle between frames."""
 
     trail: deque = field(default_factory=deque)
+    reference: deque = field(default_factory=deque)  # the leader's reference p_r(t) so far
     label: viser.LabelHandle | None = None
     label_text: str = ""
     gizmo: viser.TransformControlsHandle | None = None
@@ -160,6 +163,13 @@ class SwarmScene:
                 tr.append(p.copy())
                 while len(tr) > self._trail_points:
                     tr.popleft()
+            target = telem[s].target_enu_m
+            ref = self._tracks[s].reference
+            if telem[s].role is Role.LEADER and target is not None and (
+                    not ref or np.linalg.norm(ref[-1] - target) > _MIN_TRAIL_STEP_M):
+                ref.append(np.asarray(target, dtype=np.float32))
+                while len(ref) > _REFERENCE_POINTS:
+                    ref.popleft()
         self._draw_targets(telem)
         self._draw_graph(telem, order, status)
         if slow:
@@ -250,13 +260,13 @@ class SwarmScene:
     def _draw_trails(self, order: tuple[int, ...], telem: dict[int, Telemetry]) -> None:
         segs, cols = [], []
         for s in order:
-            tr = self._tracks[s].trail
-            if len(tr) < 2:
-                continue
-            a = np.array(tr, dtype=np.float32)
-            segs.append(np.stack([a[:-1], a[1:]], axis=1))
             rgb = LEADER_RGB if telem[s].role is Role.LEADER else FOLLOWER_RGB
-            cols.append(np.broadcast_to(np.uint8(rgb), (len(a) - 1, 2, 3)))
+            for points, colour in ((self._tracks[s].trail, rgb), (self._tracks[s].reference, REFERENCE_RGB)):
+                if len(points) < 2:
+                    continue
+                a = np.array(points, dtype=np.float32)
+                segs.append(np.stack([a[:-1], a[1:]], axis=1))
+                cols.append(np.broadcast_to(np.uint8(colour), (len(a) - 1, 2, 3)))
         if not segs:
             return
         pts, rgb = np.concatenate(segs), np.concatenate(cols)

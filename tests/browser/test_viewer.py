@@ -240,5 +240,9 @@ def test_camera_follows_the_swarm_until_unticked(swarm, browser):
         page.get_by_role("button", name="Start scenario").click()
         assert poll_until(lambda: swarm.phase > 0.5, DEADLINE_S)  # the swarm moved ~1.5 m
         assert np.linalg.norm(camera().look_at - before) < 0.05  # and the camera stayed
+        # the leader's reference trajectory is drawn as it unrolls (from its telemetry target)
+        ref = lambda: list(viewer.scene._tracks[1].reference)  # noqa: E731
+        assert poll_until(lambda: len(ref()) >= 10, DEADLINE_S), ref()
+        assert np.linalg.norm(ref()[-1] - ref()[0]) > 0.5
     finally:
         viewer.stop()
