@@ -94,8 +94,7 @@ def test_set_offset_that_conflicts_with_dependants_is_refused():
     f = v_formation(3)  # follower-follower edges: moving one breaks the others' offsets
     j = f.followers[0]
     dependants = f.dependants(j)
-    if not dependants:
-        pytest.skip("this V has no follower depending on another")
+    assert dependants, "the test needs a follower that another follower depends on"
     d = decide(Phase.RUNNING, Command.set_offset(j, tuple(f.slot(j) + [0.0, 0.0, 1.5])), ctx(f))
     assert not d.accepted and "conflicting offsets" in d.message
 
