@@ -48,7 +48,8 @@ solved before the OFFBOARD switch never holds. It finishes like the leader's pro
 the scenario's steps, or as soon as the leader's liveliness token goes away.
 
 Commands from viewers are decided by :func:`gcs.service_commands.decide` on the Zenoh thread
-and carried out here, on the control thread.
+and carried out here, on the control thread. SET_INFO_PATTERN while RUNNING takes effect at the
+step boundary named in its reply (:meth:`FormationService._switch_info`).
 """
 
 from __future__ import annotations
@@ -178,6 +179,8 @@ class FormationService:
         self._lat_file = None
         self._steps = 0
         self._heard: dict[int, NeighbourData] = {}
+        self._info_next: tuple[InfoPattern, int] | None = None  # a RUNNING SET_INFO: (info, from step)
+        self._k_ref, self._t_next = 0, None  # steps flown and the next one's sim time (see _loop)
         self._pre_step = False
         self.exit_code = 0
         self._solve_s: list[float] = []  # the leader's P1 wall times (for the latency estimate)
@@ -208,8 +211,10 @@ class FormationService:
             leader_z = float(snap.p_enu_m[2]) if snap is not None else math.nan
             on_ground = all((s := l.telemetry()) is not None and s.landed_state is LandedState.ON_GROUND
                             for l in self.links.values())
+            t_next = self._t_next  # step _k_ref is due (or being flown) at t_next: a switch starts after it
+            switch_at = (self._k_ref + 1, t_next + self.T) if t_next is not None else None
             ctx = CommandContext(self.formation, self.info, leader_z, on_ground, tuple(self.followers),
-                                 resolve=self.config.scenario_resolver)
+                                 resolve=self.config.scenario_resolver, switch_at=switch_at)
             d = decide(self.phase, cmd, ctx)
             if d.accepted:
                 self.phase = d.phase
@@ -348,8 +353,9 @@ class FormationService:
                     self.exit_code = 1
                     self._stop.set()
                     return
-                self._k_ref += 1
-                self._t_next += self.T
+                with self._lock:  # handle_command reads the pair
+                    self._k_ref += 1
+                    self._t_next += self.T
                 if self._k_ref >= int(math.floor(self.config.duration_s / self.T + 1e-9)) + 1:  # SET_SCENARIO may change it
                     self._finish()
             elif self.phase is Phase.FINISHED and self.config.exit_when_done:
@@ -388,7 +394,10 @@ class FormationService:
             elif k is ActionKind.DISARM:
                 for link in self.links.values():
                     link.disarm()
+            elif k is ActionKind.SET_INFO and a.from_step is not None:  # RUNNING: at that step boundary
+                self._info_next = (a.info, a.from_step)
             elif k is ActionKind.SET_INFO:
+                self._info_next = None
                 self.info = a.info
                 self._build_agents()
             elif k is ActionKind.SET_FORMATION:
@@ -411,11 +420,29 @@ class FormationService:
         self.config = replace(self.config, reference=a.reference, formation=a.formation,
                               scenario_name=a.scenario, **kw)
         self.formation = a.formation
+        if self._info_next is not None:  # a switch pending from the run before: its step numbers restart
+            self.info = self._info_next[0]
+            self._info_next = None
         self._build_agents()
         self._k_ref, self._t_next = 0, None
         self._warm_up()  # the new P1's first (cold) solve, not on the first step
         log.info("scenario %s set: %s, %d steps", a.scenario, type(a.reference).__name__,
                  int(math.floor(self.config.duration_s / self.T + 1e-9)) + 1)
+
+    def _switch_info(self, info: InfoPattern) -> None:
+        """P2 <-> P3 in place at a step boundary (warm starts and P1's state kept): a follower's
+        pattern changes only how it predicts its neighbours, and from this step every hosted
+        agent publishes the new kind. What was heard in the old kind stays usable (the bus
+        table is re-read with the new pattern this step): a StateLimited input under P2 is a
+        (1, 3) plan whose one stage repeats; a StateFull plan under P3 is read by its first row."""
+        was, self.info = self.info, info
+        self._info_next = None
+        if self.leader is not None:
+            self.leader.info = info
+        for agent in self.followers.values():
+            agent.config = replace(agent.config, info=info)
+            agent.mpc.config = replace(agent.mpc.config, info=info)
+        log.info("information pattern %s -> %s from step %d", was.value, info.value, self._k_ref)
 
     def _enter_offboard(self, arm: bool) -> None:
         """Arm, stream the first step's setpoints, then switch to OFFBOARD (as PX4 requires).
@@ -509,6 +536,8 @@ class FormationService:
 
     def _step(self, t_k: float, t_ref: float) -> None:
         self._step_offsets = []
+        if self._info_next is not None and self._k_ref >= self._info_next[1]:
+            self._switch_info(self._info_next[0])
         # Sample early by the expected latency, so the setpoint acts from about t_k (as offline);
         # the half stream period centres the sample's stamp (on the vehicle's 20 ms grid) on
         # t_k - lead instead of always after it. Before any latency is measured (step 1) the

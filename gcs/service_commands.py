@@ -24,6 +24,12 @@ name is looked up by the injected ``CommandContext.resolve`` (``gcs`` may not im
 ``sitl``; ``mavswarm formation`` passes one built on ``sitl.scenarios.resolve_scenario``),
 and the scenario is accepted only if its agents and leader are exactly this swarm's: the
 vehicles are already flying, a scenario cannot add, drop or re-role one.
+
+SET_INFO_PATTERN (P2 <-> P3) is accepted in RUNNING too: the control thread switches every
+hosted agent at a step boundary (``CommandContext.switch_at``, the step and its vehicle sim
+time, is named in the reply; from that step everyone publishes the new kind). While RUNNING
+it is refused unless this process flies every follower: in a spread swarm the others'
+processes would go on with the old pattern.
 """
 
 from __future__ import annotations
@@ -83,6 +89,7 @@ class Action:
     reference: Any = None  # a gcs.control.references.Reference (SET_SCENARIO)
     scenario: str | None = None
     duration_s: float | None = None
+    from_step: int | None = None  # SET_INFO while RUNNING: the first step flown with it (None: at once)
 
 
 @dataclass(frozen=True)
@@ -95,6 +102,7 @@ class CommandContext:
     all_on_ground: bool = True
     followers_here: tuple[int, ...] = field(default=())  # followers this service flies (all if empty)
     resolve: ScenarioResolver | None = None  # SET_SCENARIO's name lookup (None: not configured)
+    switch_at: tuple[int, float] | None = None  # RUNNING: (step, its vehicle sim time s) a switch can start at
 
 
 @dataclass(frozen=True)
@@ -125,7 +133,7 @@ _WHEN = {  # code -> phases in which it is accepted
     CommandCode.RESUME: {Phase.HELD},
     CommandCode.LAND: {Phase.ARMED, Phase.RUNNING, Phase.HELD, Phase.FINISHED},
     CommandCode.DISARM: {Phase.ARMED, Phase.FINISHED, Phase.LANDING, Phase.IDLE},
-    CommandCode.SET_INFO_PATTERN: {Phase.IDLE, Phase.ARMED, Phase.HELD, Phase.FINISHED},
+    CommandCode.SET_INFO_PATTERN: {Phase.IDLE, Phase.ARMED, Phase.RUNNING, Phase.HELD, Phase.FINISHED},
     CommandCode.SET_OFFSET: {Phase.IDLE, Phase.ARMED, Phase.RUNNING, Phase.HELD, Phase.FINISHED},
     CommandCode.SET_SCENARIO: {Phase.IDLE, Phase.ARMED, Phase.HELD, Phase.FINISHED},
 }
@@ -164,13 +172,29 @@ def decide(phase: Phase, cmd: Command, ctx: CommandContext) -> Decision:
             return _refuse(phase, "DISARM refused: a vehicle is in the air (LAND first)")
         return _accept(Phase.IDLE, "disarming every vehicle", Action(ActionKind.DISARM))
     if code is CommandCode.SET_INFO_PATTERN:
-        info = InfoPattern.FULL if cmd.info is WireInfo.FULL else InfoPattern.LIMITED
-        return _accept(phase, f"information pattern {info.value} "
-                              f"(P{2 if info is InfoPattern.FULL else 3}) from the next run step",
-                       Action(ActionKind.SET_INFO, info=info))
+        return _set_info(phase, cmd, ctx)
     if code is CommandCode.SET_SCENARIO:
         return _set_scenario(phase, cmd, ctx)
     return _set_offset(phase, cmd, ctx)
+
+
+def _set_info(phase: Phase, cmd: Command, ctx: CommandContext) -> Decision:
+    """P2 <-> P3; while RUNNING only for a process flying every follower, from a named step."""
+    info = InfoPattern.FULL if cmd.info is WireInfo.FULL else InfoPattern.LIMITED
+    name = f"information pattern {info.value} (P{2 if info is InfoPattern.FULL else 3})"
+    if phase is not Phase.RUNNING:
+        return _accept(phase, f"{name} from the next run step", Action(ActionKind.SET_INFO, info=info))
+    f = ctx.formation
+    if ctx.followers_here and set(ctx.followers_here) != set(f.followers):
+        return _refuse(phase, f"SET_INFO_PATTERN refused while RUNNING: this process flies followers "
+                              f"{sorted(ctx.followers_here)} of {list(f.followers)}; the others' processes "
+                              f"would keep the old pattern (HOLD, then switch every process)")
+    if ctx.switch_at is None:
+        return _refuse(phase, "SET_INFO_PATTERN refused: the run has no next step yet (try again)")
+    k, t_s = ctx.switch_at
+    return _accept(phase, f"{name} from step {k} (vehicle sim time {t_s:.3f} s): every agent publishes "
+                          f"{'StateFull' if info is InfoPattern.FULL else 'StateLimited'} from then on",
+                   Action(ActionKind.SET_INFO, info=info, from_step=k))
 
 
 def _unpack(found: Any) -> tuple[Any, Formation, float | None]:

@@ -242,7 +242,8 @@ def test_spread_swarm_held_follower_resumes_when_its_leader_comes_back(tmp_path)
 
 def test_viewer_commands_over_zenoh_drive_the_service(tmp_path):
     from gcs.links.bus_config import BusConfig
-    from gcs.links.codec import WireMode
+    from gcs.links.codec import InfoPattern as WireInfo
+    from gcs.links.codec import StateFull, StateLimited, WireMode
     from gcs.links.command_codec import Command
     from gcs.links.keys import Role
     from gcs.links.zenoh_bus import ZenohBus, poll_until
@@ -261,6 +262,7 @@ def test_viewer_commands_over_zenoh_drive_the_service(tmp_path):
                 # the service's status: answered at once by its queryable, then put on changes
                 from gcs.links.status_codec import ServicePhase
                 bus.subscribe_service_status()
+                bus.subscribe_states(None)
                 assert poll_until(lambda: bus.latest_service_status() is not None, 30), svc.text()
                 st = bus.latest_service_status()
                 assert (st.phase, st.scenario, st.speedup, st.leader) == (ServicePhase.IDLE, "line", 2.0, 1)
@@ -288,11 +290,29 @@ def test_viewer_commands_over_zenoh_drive_the_service(tmp_path):
                 assert not r.accepted and "RUNNING" in r.message
                 assert poll_until(lambda: mode(2) is WireMode.OFFBOARD and mode(1) is WireMode.OFFBOARD, 60), \
                     svc.text()
+
+                def kinds(kind, after_s=-1.0):  # every agent's latest state is ``kind``, stamped after after_s
+                    st = [bus.latest_state(s) for s in (1, 2, 3)]
+                    return all(isinstance(m, kind) and m.t_sim_s > after_s for m in st)
+
+                # P2 -> P3 while RUNNING: from the step the reply names, everyone publishes StateLimited
+                assert poll_until(lambda: kinds(StateFull), 30), svc.text()
+                r = bus.send_command(Command.set_info_pattern(WireInfo.LIMITED), 5)
+                assert r.accepted and "from step" in r.message and "StateLimited" in r.message, r.message
+                t_switch = float(r.message.split("sim time ")[1].split(" s")[0])
+                assert poll_until(lambda: kinds(StateLimited), 30), svc.text()
+                assert poll_until(lambda: bus.latest_service_status().info is WireInfo.LIMITED, 30), svc.text()
+                assert poll_until(lambda: kinds(StateLimited, t_switch + 1.0), 30), svc.text()  # still flying
+                assert phase() is ServicePhase.RUNNING
                 assert bus.send_command(Command.hold(), 5).accepted
                 assert poll_until(lambda: phase() is ServicePhase.HELD, 30), svc.text()
                 assert poll_until(lambda: mode(3) in (WireMode.HOLD, WireMode.ON_GROUND), 60), svc.text()
                 assert bus.send_command(Command.resume(), 5).accepted
                 assert poll_until(lambda: mode(3) is WireMode.OFFBOARD, 60), svc.text()
+                # the run goes on under P3 to the scenario's end, in formation
+                assert poll_until(lambda: phase() is ServicePhase.FINISHED, 90), svc.text()
+                errs = {s: bus.latest_telemetry()[s].error_m for s in (2, 3)}
+                assert all(e is not None and e < 0.5 for e in errs.values()), errs
                 assert bus.send_command(Command.land(), 5).accepted
                 assert poll_until(lambda: mode(1) is WireMode.LAND, 60), svc.text()
         finally:

@@ -41,7 +41,7 @@ def test_accepted_in_the_right_phase(phase, cmd, next_phase, action):
     (Phase.RUNNING, Command.resume()),
     (Phase.IDLE, Command.land()),
     (Phase.RUNNING, Command.arm_all()),
-    (Phase.RUNNING, Command.set_info_pattern(WireInfo.LIMITED)),  # hold first
+    (Phase.LANDING, Command.set_info_pattern(WireInfo.LIMITED)),
 ])
 def test_refused_in_the_wrong_phase(phase, cmd):
     d = decide(phase, cmd, ctx())
@@ -61,7 +61,33 @@ def test_set_speedup_is_refused_with_a_reason():
 
 def test_set_info_pattern_maps_the_wire_enum():
     d = decide(Phase.IDLE, Command.set_info_pattern(WireInfo.LIMITED), ctx())
-    assert d.action.info is InfoPattern.LIMITED
+    assert d.action.info is InfoPattern.LIMITED and d.action.from_step is None  # not running: at once
+
+
+def _running(followers_here=(), switch_at=(12, 4.5)):
+    return CommandContext(paper_formation(), InfoPattern.FULL, 2.0, False, followers_here, switch_at=switch_at)
+
+
+@pytest.mark.parametrize("wire, info, kind", [(WireInfo.LIMITED, InfoPattern.LIMITED, "StateLimited"),
+                                              (WireInfo.FULL, InfoPattern.FULL, "StateFull")])
+def test_set_info_pattern_while_running_names_the_step(wire, info, kind):
+    d = decide(Phase.RUNNING, Command.set_info_pattern(wire), _running(followers_here=(2, 3)))
+    assert d.accepted and d.phase is Phase.RUNNING, d.message
+    assert d.action.kind is ActionKind.SET_INFO and d.action.info is info and d.action.from_step == 12
+    assert "from step 12" in d.message and "4.500 s" in d.message and kind in d.message
+
+
+def test_set_info_pattern_while_running_refused_when_followers_live_elsewhere():
+    d = decide(Phase.RUNNING, Command.set_info_pattern(WireInfo.LIMITED), _running(followers_here=(2,)))
+    assert not d.accepted and d.action is None and d.phase is Phase.RUNNING
+    assert "flies followers [2] of [2, 3]" in d.message and "old pattern" in d.message
+    d = decide(Phase.HELD, Command.set_info_pattern(WireInfo.LIMITED), _running(followers_here=(2,)))
+    assert d.accepted  # not running: each process switches on its own before RESUME
+
+
+def test_set_info_pattern_while_running_before_the_first_step_is_refused():
+    d = decide(Phase.RUNNING, Command.set_info_pattern(WireInfo.LIMITED), _running(switch_at=None))
+    assert not d.accepted and "no next step" in d.message
 
 
 def test_set_offset_accepted_builds_the_new_formation():
