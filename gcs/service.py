@@ -214,7 +214,8 @@ class FormationService:
             t_next = self._t_next  # step _k_ref is due (or being flown) at t_next: a switch starts after it
             switch_at = (self._k_ref + 1, t_next + self.T) if t_next is not None else None
             ctx = CommandContext(self.formation, self.info, leader_z, on_ground, tuple(self.followers),
-                                 resolve=self.config.scenario_resolver, switch_at=switch_at)
+                                 resolve=self.config.scenario_resolver, switch_at=switch_at,
+                                 agents_here=tuple(self.hosted))
             d = decide(self.phase, cmd, ctx)
             if d.accepted:
                 self.phase = d.phase
@@ -406,11 +407,26 @@ class FormationService:
                     agent.mpc.set_offsets(self.formation.offsets(i))
             elif k is ActionKind.SET_SCENARIO:
                 self._set_scenario(a)
+            elif k is ActionKind.SET_SPEEDUP:
+                self._set_speedup(a.speedup)
         except Exception as e:  # a refused MAVLink command: report, keep the service up
             log.error("action %s failed: %s", k.name, e)
             if k is ActionKind.START and self.config.autostart and self.config.exit_when_done:
                 self.exit_code = 1  # unattended: nobody would send START again; do not idle forever
                 self._stop.set()
+
+    def _set_speedup(self, speedup: float) -> None:
+        """Every vehicle's SIM_SPEEDUP, one after the other (each rebases its own clock, so sim
+        time stays continuous; between the first and the last set, a few ms of wall time, the
+        vehicles run at different rates). Then the wall-clock pacing follows: the links re-fit
+        their sim-rate estimate, the setpoint keep-alive and the status use the new factor."""
+        old = self.config.speedup_hint
+        for s, link in self.links.items():
+            link.set_param("SIM_SPEEDUP", speedup)
+            link.rate_changed(speedup)
+        self.config = replace(self.config, speedup_hint=speedup)
+        self.setpoints.max_age_wall_s *= max(0.1, old) / max(0.1, speedup)
+        log.info("speed-up %g -> %g on vehicles %s", old, speedup, sorted(self.links))
 
     def _set_scenario(self, a: Action) -> None:
         """Not RUNNING (decide refuses it then): swap reference, formation and duration,

@@ -30,6 +30,12 @@ hosted agent at a step boundary (``CommandContext.switch_at``, the step and its 
 time, is named in the reply; from that step everyone publishes the new kind). While RUNNING
 it is refused unless this process flies every follower: in a spread swarm the others'
 processes would go on with the old pattern.
+
+SET_SPEEDUP (0 < s <= :data:`MAX_SPEEDUP`) is accepted in every phase, but only by a process
+that flies every agent of the swarm (``CommandContext.agents_here`` empty or all of them): it
+sets the vehicles' ``SIM_SPEEDUP`` parameter, and a spread swarm's other processes would keep
+pacing their wall-clock timeouts at the old rate. The vehicles rebase their clocks, so
+simulated time (and with it the run) stays continuous.
 """
 
 from __future__ import annotations
@@ -48,9 +54,10 @@ from gcs.links.codec import InfoPattern as WireInfo
 from gcs.links.command_codec import Command, CommandCode, ReplyStatus
 
 __all__ = ["Phase", "ActionKind", "Action", "CommandContext", "Decision", "decide", "MIN_SLOT_GAP_M",
-           "ScenarioResolver"]
+           "ScenarioResolver", "MAX_SPEEDUP"]
 
 MIN_SLOT_GAP_M = 0.5  # a new slot closer than this to another agent's slot is refused
+MAX_SPEEDUP = 50.0  # the vehicles' SIM_SPEEDUP bound (vehicles.param_table.MAX_SPEEDUP)
 
 
 class Phase(enum.Enum):
@@ -73,6 +80,7 @@ class ActionKind(enum.Enum):
     SET_INFO = "set_info"
     SET_FORMATION = "set_formation"
     SET_SCENARIO = "set_scenario"
+    SET_SPEEDUP = "set_speedup"
 
 
 # name -> (reference, formation[, duration_s]) or an object with .reference, .formation
@@ -90,6 +98,7 @@ class Action:
     scenario: str | None = None
     duration_s: float | None = None
     from_step: int | None = None  # SET_INFO while RUNNING: the first step flown with it (None: at once)
+    speedup: float | None = None  # SET_SPEEDUP: the new sim seconds per wall second
 
 
 @dataclass(frozen=True)
@@ -103,6 +112,7 @@ class CommandContext:
     followers_here: tuple[int, ...] = field(default=())  # followers this service flies (all if empty)
     resolve: ScenarioResolver | None = None  # SET_SCENARIO's name lookup (None: not configured)
     switch_at: tuple[int, float] | None = None  # RUNNING: (step, its vehicle sim time s) a switch can start at
+    agents_here: tuple[int, ...] = field(default=())  # agents (leader too) this service flies (all if empty)
 
 
 @dataclass(frozen=True)
@@ -143,8 +153,7 @@ def decide(phase: Phase, cmd: Command, ctx: CommandContext) -> Decision:
     """Accept or refuse ``cmd`` in ``phase``; never raises on a well-formed command."""
     code = cmd.code
     if code is CommandCode.SET_SPEEDUP:
-        return _refuse(phase, "SET_SPEEDUP is not supported live: the vehicles' simulated clock "
-                              "runs at the speed-up they were launched with (restart with --speedup)")
+        return _set_speedup(phase, cmd, ctx)
     if code is CommandCode.SET_SCENARIO and phase is Phase.RUNNING:
         return _refuse(phase, "SET_SCENARIO refused while RUNNING: HOLD first, then SET_SCENARIO and RESUME")
     allowed = _WHEN.get(code)
@@ -195,6 +204,20 @@ def _set_info(phase: Phase, cmd: Command, ctx: CommandContext) -> Decision:
     return _accept(phase, f"{name} from step {k} (vehicle sim time {t_s:.3f} s): every agent publishes "
                           f"{'StateFull' if info is InfoPattern.FULL else 'StateLimited'} from then on",
                    Action(ActionKind.SET_INFO, info=info, from_step=k))
+
+
+def _set_speedup(phase: Phase, cmd: Command, ctx: CommandContext) -> Decision:
+    """Every vehicle's clock factor, in any phase, only when this process flies the whole swarm."""
+    s = cmd.speedup
+    if s is None or not (math.isfinite(s) and 0.0 < s <= MAX_SPEEDUP):
+        return _refuse(phase, f"SET_SPEEDUP refused: the speed-up must be in (0, {MAX_SPEEDUP:g}], got {s!r}")
+    f = ctx.formation
+    if ctx.agents_here and set(ctx.agents_here) != set(f.agents):
+        return _refuse(phase, f"SET_SPEEDUP refused: this process flies agents {sorted(ctx.agents_here)} of "
+                              f"{sorted(f.agents)}; the others' processes would keep pacing at the old "
+                              f"speed-up (restart the swarm with --speedup)")
+    return _accept(phase, f"speed-up {s:g}: every vehicle's SIM_SPEEDUP is set to {s:g} (sim time stays "
+                          f"continuous)", Action(ActionKind.SET_SPEEDUP, speedup=float(s)))
 
 
 def _unpack(found: Any) -> tuple[Any, Formation, float | None]:

@@ -15,6 +15,9 @@ Three groups, each backed by a frozen dataclass, so every change is validated by
   ``config`` at use), the gains only at start (the position controller is built once).
 - ``P4_*``: the onboard attitude MPC (:class:`~vehicles.attitude_mpc.AttitudeMpcConfig`),
   built once at start, so settable at start only. Weight triples appear per axis (_R, _P, _Y).
+- ``SIM_SPEEDUP``: the simulation's speed-up (simulated seconds per wall second), writable
+  while running (0 < s <= :data:`MAX_SPEEDUP`); the vehicle process rebases its clock on a
+  change so simulated time stays continuous. Its start value is ``--speedup``.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ from vehicles.attitude_mpc import AttitudeMpcConfig
 from vehicles.autopilot import AutopilotConfig
 from vehicles.params import QuadParams
 
-__all__ = ["ParamTable", "RUNTIME_WRITABLE", "MAX_NAME_LEN"]
+__all__ = ["ParamTable", "RUNTIME_WRITABLE", "MAX_NAME_LEN", "MAX_SPEEDUP", "SPEEDUP_PARAM"]
 
 MAX_NAME_LEN = 16
 
@@ -50,14 +53,16 @@ _P4_NAMES = {
     "eps_abs": "P4_EPS_ABS", "eps_rel": "P4_EPS_REL", "max_iter": "P4_MAX_ITER",
 }
 RUNTIME_WRITABLE = frozenset({"COM_OF_LOSS_T", "COM_DL_LOSS_T", "MIS_TAKEOFF_ALT", "MPC_LAND_SPEED",
-                              "COM_DISARM_LAND"})
+                              "COM_DISARM_LAND", "SIM_SPEEDUP"})
+SPEEDUP_PARAM = "SIM_SPEEDUP"
+MAX_SPEEDUP = 50.0  # beyond this a 250 Hz plant cannot keep up on one core anyway
 _AXES = ("_R", "_P", "_Y")
 
 
 @dataclass(frozen=True, slots=True)
 class _Entry:
     name: str
-    group: str  # "quad" | "ap" | "p4"
+    group: str  # "quad" | "ap" | "p4" | "sim"
     field: str
     index: int | None  # element of a triple, or None for a scalar
     integer: bool
@@ -81,6 +86,7 @@ def _entries() -> tuple[_Entry, ...]:
                 out.append(_Entry(base, group, f.name, None, isinstance(v, int)))
             elif isinstance(v, tuple) and len(v) == 3 and all(isinstance(c, (int, float)) for c in v):
                 out.extend(_Entry(base[:MAX_NAME_LEN - 2] + a, group, f.name, i, False) for i, a in enumerate(_AXES))
+    out.append(_Entry(SPEEDUP_PARAM, "sim", "speedup", None, False))
     seen: set[str] = set()
     for e in out:
         if e.name in seen or len(e.name) > MAX_NAME_LEN:
@@ -96,9 +102,12 @@ _INDEX = {e.name: i for i, e in enumerate(_ENTRIES)}
 class ParamTable:
     """Current parameter values of one vehicle; every change is validated before it is kept."""
 
-    def __init__(self, quad: QuadParams, config: AutopilotConfig) -> None:
+    def __init__(self, quad: QuadParams, config: AutopilotConfig, speedup: float = 1.0) -> None:
+        if not (isinstance(speedup, (int, float)) and math.isfinite(speedup) and speedup > 0.0):
+            raise ValueError(f"speedup must be a finite number > 0, got {speedup!r}")
         self.quad = quad
         self.config = config
+        self.speedup = float(speedup)
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -126,6 +135,11 @@ class ParamTable:
             raise ValueError(f"{name} is read-only while running")
         if not isinstance(value, (int, float)) or not math.isfinite(value):
             raise ValueError(f"{name} must be a finite number, got {value!r}")
+        if e.group == "sim":
+            if not 0.0 < value <= MAX_SPEEDUP:
+                raise ValueError(f"{name} must be in (0, {MAX_SPEEDUP:g}], got {value!r}")
+            self.speedup = float(value)
+            return
         if e.integer:
             if float(value) != int(value):
                 raise ValueError(f"{name} must be an integer, got {value!r}")
@@ -171,4 +185,4 @@ class ParamTable:
         return _ENTRIES[i]
 
     def _group(self, group: str):
-        return {"quad": self.quad, "ap": self.config, "p4": self.config.attitude_mpc}[group]
+        return {"quad": self.quad, "ap": self.config, "p4": self.config.attitude_mpc, "sim": self}[group]

@@ -114,6 +114,7 @@ class VehicleProcess:
             raise ValueError(f"speedup must be a finite number > 0, got {speedup!r}")
         self.sysid, self.speedup = sysid, float(speedup)
         self.plant, self.autopilot, self.params = plant, autopilot, params
+        params.speedup = self.speedup  # SIM_SPEEDUP reads the clock's factor
         self._decoder = mio.MavlinkDecoder(sysid, params.quad, origin)
         self._encoder = mio.TelemetryEncoder(sysid, origin)
         self._outs = [(socket.gethostbyname(h), int(p)) for h, p in outs]
@@ -150,6 +151,18 @@ class VehicleProcess:
 
     def _target_s(self) -> float:
         return self._sim0_s + (time.monotonic() - self._mono0) * self.speedup
+
+    def set_speedup(self, speedup: float) -> None:
+        """Change the clock's factor so simulated time stays continuous: the target time now is
+        kept and runs on at ``speedup`` from here (the ``epoch`` is rebased, conceptually
+        ``epoch' = wall - t_now / speedup``). Timeouts are in simulated seconds and unaffected."""
+        if not (math.isfinite(speedup) and speedup > 0.0):
+            raise ValueError(f"speedup must be a finite number > 0, got {speedup!r}")
+        mono = time.monotonic()
+        self._sim0_s = max(self._sim0_s + (mono - self._mono0) * self.speedup, self.t_s)
+        self._mono0, self.speedup = mono, float(speedup)
+        self.epoch_unix_s = time.time() - self._sim0_s / self.speedup
+        self.params.speedup = self.speedup
 
     def request_stop(self) -> None:
         self._stop = True
@@ -407,13 +420,15 @@ class VehicleProcess:
             self._report(f"param:{req.name}", mav.MAV_SEVERITY_WARNING, str(exc))
             return
         self.autopilot.config = p.config  # the autopilot reads these fields at use
+        if p.speedup != self.speedup:
+            self.set_speedup(p.speedup)
         log.info("parameter %s = %g", req.name, p.value(req.name))
         self._send_param(req.name)
 
 
 def run(args: argparse.Namespace) -> int:
     """``mavswarm vehicle``: build the vehicle from the flags, serve until SIGTERM/SIGINT."""
-    table = ParamTable(QuadParams(), AutopilotConfig())
+    table = ParamTable(QuadParams(), AutopilotConfig(), speedup=args.speedup)
     table.apply_assignments(list(args.param))  # ValueError -> one-line error, exit 2 (cli.py)
     if args.z < 0.0:
         raise ValueError(f"--z must be >= 0 (ENU height), got {args.z}")
@@ -425,7 +440,7 @@ def run(args: argparse.Namespace) -> int:
     autopilot = Autopilot(table.quad, table.config)
     try:
         proc = VehicleProcess(sysid=args.sysid, port=port, plant=plant, autopilot=autopilot, params=table,
-                              speedup=args.speedup, epoch_unix_s=args.epoch, outs=args.out)
+                              speedup=table.speedup, epoch_unix_s=args.epoch, outs=args.out)
     except OSError as exc:
         log.error("cannot bind 127.0.0.1:%d: %s", port, exc)
         return 1

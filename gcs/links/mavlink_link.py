@@ -57,7 +57,7 @@ from vehicles import frames  # noqa: E402
 from vehicles.params import PAPER_QUAD, QuadParams  # noqa: E402
 
 __all__ = [
-    "LinkConfig", "MavlinkLink", "CommandAck", "LinkError", "LinkTimeout", "LinkLost", "LinkClosed",
+    "LinkConfig", "MavlinkLink", "ParamRejected", "CommandAck", "LinkError", "LinkTimeout", "LinkLost", "LinkClosed",
     "CommandRejected", "CommandTimeout", "FlightMode", "LandedState", "VehicleTelemetry",
 ]
 
@@ -69,6 +69,10 @@ _MAX_PACKET = 2048
 #: Message ids the link never decodes: nothing in the link or its telemetry reads them
 #: (``last_message`` of these stays None; ``skipped_counts`` counts them).
 SKIPPED_MSG_IDS: frozenset[int] = frozenset({mav.MAVLINK_MSG_ID_SYSTEM_TIME})
+
+
+class ParamRejected(LinkError):
+    """The vehicle answered a PARAM_SET with a value other than the one asked for (it refused)."""
 
 
 class MavlinkLink:
@@ -104,6 +108,8 @@ class MavlinkLink:
         self._telemetry = TelemetryStore(sysid)
         self._clock = SimClockEstimator(config.timesync_window, config.sim_rate_hint)
         self._acks: dict[int, mav.MAVLink_command_ack_message] = {}
+        self._param_values: dict[str, mav.MAVLink_param_value_message] = {}
+        self._param_lock = threading.Lock()
         self._cmd_locks: dict[int, threading.Lock] = {}
         self._pending_ts1: dict[int, float] = {}
         self._connected = False
@@ -201,6 +207,24 @@ class MavlinkLink:
         with self._cond:
             return self._clock.rate
 
+    def rate_changed(self, sim_rate: float) -> None:
+        """The vehicle's speed-up is now ``sim_rate``: re-fit the clock from here on.
+
+        The stamps measured at the old rate would bend the slope for the whole rate window
+        (seconds of wrong heartbeat pacing and loss timeouts), so the estimator starts over
+        with ``sim_rate`` as its hint, keeping only the newest TIMESYNC exchange: sim time is
+        continuous across the change, so that one sample still anchors the offset."""
+        if not (is_real(sim_rate) and math.isfinite(sim_rate) and sim_rate > 0.0):
+            raise ValueError(f"sim rate must be a finite number > 0, got {sim_rate!r}")
+        with self._cond:
+            old = self._clock
+            fresh = SimClockEstimator(self.config.timesync_window, float(sim_rate))
+            if old._samples:  # noqa: SLF001 - same package, read-only
+                mid, sim, rtt = old._samples[-1]
+                fresh.add(mid - rtt / 2.0, sim, mid + rtt / 2.0)
+            self._clock = fresh
+            self._cond.notify_all()
+
     def sim_time_now_estimate(self) -> float | None:
         """The vehicle's simulated time now (s), from TIMESYNC (None before the first answer)."""
         with self._cond:
@@ -262,6 +286,49 @@ class MavlinkLink:
                 if remaining <= 0.0:
                     return None
                 self._cond.wait(remaining)
+
+    def set_param(self, name: str, value: float, timeout_s: float | None = None,
+                  tries: int | None = None) -> float:
+        """PARAM_SET ``name`` = ``value`` and wait for the vehicle's PARAM_VALUE of it, resending
+        on timeout like commands. Returns the value the vehicle reports; raises ParamRejected if
+        it reports another one (it refused and says why in a STATUSTEXT), LinkTimeout after
+        ``tries`` unanswered sends, LinkLost if the vehicle falls silent meanwhile."""
+        if not isinstance(name, str) or not 1 <= len(name) <= 16 or not name.isascii():
+            raise ValueError(f"parameter name must be 1..16 ASCII characters, got {name!r}")
+        if not is_real(value) or not math.isfinite(value):
+            raise ValueError(f"parameter {name} needs a finite number, got {value!r}")
+        timeout_s = self.config.command_timeout_s if timeout_s is None else timeout_s
+        tries = self.config.command_tries if tries is None else tries
+        if not is_real(timeout_s) or timeout_s <= 0.0 or isinstance(tries, bool) or not isinstance(tries, int) \
+                or tries < 1:
+            raise ValueError(f"need timeout_s > 0 and tries >= 1, got {timeout_s!r}, {tries!r}")
+        wanted = float(np.float32(value))  # REAL32 on the wire
+        with self._param_lock:
+            for attempt in range(tries):
+                with self._cond:
+                    self._check_usable(lost_raises=True)
+                    self._param_values.pop(name, None)
+                if attempt:
+                    self.command_retries += 1
+                    log.info("vehicle %d: PARAM_SET %s unanswered, retry %d", self.sysid, name, attempt)
+                self._send(self._tx.param_set_encode(self.sysid, self.config.vehicle_compid, name.encode(),
+                                                     wanted, mav.MAV_PARAM_TYPE_REAL32))
+                deadline = time.monotonic() + timeout_s
+                with self._cond:
+                    while name not in self._param_values:
+                        self._check_usable(lost_raises=True)
+                        remaining = deadline - time.monotonic()
+                        if remaining <= 0.0:
+                            break
+                        self._cond.wait(remaining)
+                    got = self._param_values.get(name)
+                if got is None:
+                    continue
+                if float(np.float32(got.param_value)) != wanted:
+                    raise ParamRejected(f"vehicle {self.sysid} kept {name} = {got.param_value:g} "
+                                        f"(asked for {value:g})")
+                return float(got.param_value)
+            raise LinkTimeout(f"vehicle {self.sysid}: no PARAM_VALUE for {name} after {tries} PARAM_SETs")
 
     def arm(self) -> CommandAck:
         return self.command_long(mav.MAV_CMD_COMPONENT_ARM_DISARM, [1.0])
@@ -454,6 +521,8 @@ class MavlinkLink:
             if name == "COMMAND_ACK":
                 if msg.target_system in (0, self.config.own_sysid):
                     self._acks[msg.command] = msg
+            elif name == "PARAM_VALUE":
+                self._param_values[text_of(msg.param_id)] = msg
             elif name == "TIMESYNC":
                 self._on_timesync(msg, now)
             elif name == "STATUSTEXT":

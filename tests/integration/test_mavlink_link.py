@@ -18,6 +18,7 @@ import pytest
 
 from gcs.links.mavlink_link import (
     CommandRejected, CommandTimeout, FlightMode, LandedState, LinkConfig, LinkLost, LinkTimeout, MavlinkLink,
+    ParamRejected,
 )
 from tests.procs import VehicleProc, free_udp_port
 from vehicles.params import PAPER_QUAD
@@ -333,3 +334,25 @@ def test_redundant_streams_are_not_decoded_but_still_recorded(tmp_path):
             recorded[m.get_type()] = recorded.get(m.get_type(), 0) + 1
     for n in skipped:
         assert recorded.get(n, 0) >= counted[n] >= 3, (n, recorded, counted)
+
+
+def test_set_param_speedup_and_the_clock_refits():
+    with VehicleProc(sysid=12, speedup=1) as v, MavlinkLink(12, v.port) as link:
+        link.wait_connected(READY_S)
+        _wait_for(lambda: link.timesync_count >= 1, "a TIMESYNC answer")
+        assert link.set_param("MIS_TAKEOFF_ALT", 3.5) == 3.5
+        with pytest.raises(ParamRejected, match="SIM_SPEEDUP"):
+            link.set_param("SIM_SPEEDUP", 500.0)
+        with pytest.raises(ValueError, match="finite"):
+            link.set_param("SIM_SPEEDUP", math.nan)
+        assert link.set_param("SIM_SPEEDUP", 4.0) == 4.0
+        link.rate_changed(4.0)
+        assert link.sim_rate == 4.0  # the hint until re-measured
+        assert link.sim_time_now_estimate() is not None  # the offset survives the reset
+        with pytest.raises(ValueError, match="sim rate"):
+            link.rate_changed(0.0)
+        # The re-fitted rate comes from the new stamps only (a loose bound: the machine is shared).
+        tel = link.wait_telemetry_after(-math.inf, WAIT_S)
+        _wait_for(lambda: link.wait_telemetry_after(tel.t_sim_s + 3.0, WAIT_S) is not None, "3 sim s more")
+        assert 2.0 < link.sim_rate < 6.0
+        assert link.connected

@@ -276,8 +276,8 @@ def test_viewer_commands_over_zenoh_drive_the_service(tmp_path):
                     return None if t is None else t.mode
 
                 assert not bus.send_command(Command.hold(), 5).accepted  # not running yet
-                r = bus.send_command(Command.set_speedup(3.0), 5)
-                assert not r.accepted and "not supported live" in r.message
+                r = bus.send_command(Command.set_speedup(60.0), 5)
+                assert not r.accepted and "(0, 50]" in r.message
                 r = bus.send_command(Command.set_offset(2, (2.0, 0.0, -5.0)), 5)
                 assert not r.accepted and "below the ground" in r.message
                 before = bus.latest_service_status().slot(2)
@@ -290,6 +290,10 @@ def test_viewer_commands_over_zenoh_drive_the_service(tmp_path):
                 assert not r.accepted and "RUNNING" in r.message
                 assert poll_until(lambda: mode(2) is WireMode.OFFBOARD and mode(1) is WireMode.OFFBOARD, 60), \
                     svc.text()
+                # a live speed-up: every vehicle's SIM_SPEEDUP, the status follows, the run flies on
+                r = bus.send_command(Command.set_speedup(3.0), 5)
+                assert r.accepted and "speed-up 3" in r.message, r.message
+                assert poll_until(lambda: bus.latest_service_status().speedup == 3.0, 30), svc.text()
 
                 def kinds(kind, after_s=-1.0):  # every agent's latest state is ``kind``, stamped after after_s
                     st = [bus.latest_state(s) for s in (1, 2, 3)]

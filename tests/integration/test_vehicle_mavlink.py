@@ -394,3 +394,39 @@ def test_port_in_use_is_a_one_line_error():
         r = subprocess.run([sys.executable, "-m", "mavswarm", "vehicle", "--sysid", "1", "--port", str(port)],
                            cwd=REPO, capture_output=True, text=True, timeout=60)
     assert r.returncode != 0 and r.stdout == "" and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def _boot_ms_over(conn, wall_s: float) -> list[tuple[float, int]]:
+    """(wall, time_boot_ms) of every ATTITUDE seen during ``wall_s`` of wall time."""
+    out, end = [], time.monotonic() + wall_s
+    while time.monotonic() < end:
+        m = conn.recv_match(type="ATTITUDE", blocking=True, timeout=0.2)
+        if m is not None:
+            out.append((time.monotonic(), m.time_boot_ms))
+    return out
+
+
+def test_sim_speedup_set_live_keeps_time_continuous():
+    """PARAM_SET SIM_SPEEDUP 4 on a vehicle started at 1: simulated time runs on without a jump
+    back and (loosely, the machine is shared) faster than wall time afterwards."""
+    with VehicleProc(11, speedup=1) as v:
+        conn = connect(v.port)
+        v.wait_ready(conn)
+        conn.mav.param_request_read_send(11, 1, b"SIM_SPEEDUP", -1)
+        assert wait_msg(conn, "PARAM_VALUE", cond=lambda m: m.param_id == "SIM_SPEEDUP").param_value == 1.0
+        before = _boot_ms_over(conn, 0.5)
+        for bad in (0.0, -2.0, 51.0):  # answered with the unchanged value (STATUSTEXT is rate-limited)
+            conn.mav.param_set_send(11, 1, b"SIM_SPEEDUP", bad, mav.MAV_PARAM_TYPE_REAL32)
+            assert wait_msg(conn, "PARAM_VALUE", cond=lambda m: m.param_id == "SIM_SPEEDUP").param_value == 1.0
+        conn.mav.param_set_send(11, 1, b"SIM_SPEEDUP", 4.0, mav.MAV_PARAM_TYPE_REAL32)
+        assert wait_msg(conn, "PARAM_VALUE",
+                        cond=lambda m: m.param_id == "SIM_SPEEDUP" and m.param_value == 4.0).param_value == 4.0
+        after = _boot_ms_over(conn, 2.0)
+        stamps = [ms for _, ms in before + after]
+        assert stamps == sorted(stamps), "simulated time jumped backwards"
+        (w0, t0), (w1, t1) = after[len(after) // 4], after[-1]
+        rate = (t1 - t0) / 1000.0 / (w1 - w0)
+        print(f"sim seconds per wall second after SIM_SPEEDUP 4: {rate:.2f}")
+        assert rate > 1.5, rate  # ~4 on an idle machine; only "clearly faster than 1" is asserted
+        conn.close()
+        assert v.stop() == 0, v.logs()

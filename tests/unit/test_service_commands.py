@@ -54,9 +54,29 @@ def test_disarm_in_the_air_is_refused():
     assert not d.accepted and "in the air" in d.message
 
 
-def test_set_speedup_is_refused_with_a_reason():
-    d = decide(Phase.IDLE, Command.set_speedup(2.0), ctx())
-    assert not d.accepted and "not supported live" in d.message
+@pytest.mark.parametrize("phase", list(Phase))
+def test_set_speedup_accepted_in_every_phase_when_flying_the_whole_swarm(phase):
+    f = paper_formation()
+    for here in ((), tuple(f.agents)):
+        c = CommandContext(f, InfoPattern.FULL, 2.0, True, agents_here=here)
+        d = decide(phase, Command.set_speedup(2.5), c)
+        assert d.accepted and d.phase is phase and "2.5" in d.message
+        assert d.action.kind is ActionKind.SET_SPEEDUP and d.action.speedup == 2.5
+
+
+def test_set_speedup_bounds():
+    assert decide(Phase.RUNNING, Command.set_speedup(50.0), ctx()).accepted
+    d = decide(Phase.RUNNING, Command.set_speedup(50.5), ctx())
+    assert not d.accepted and "(0, 50]" in d.message and d.action is None
+
+
+def test_set_speedup_refused_when_agents_live_elsewhere():
+    f = paper_formation()
+    here = tuple(f.agents)[:-1]
+    c = CommandContext(f, InfoPattern.FULL, 2.0, True, agents_here=here)
+    d = decide(Phase.RUNNING, Command.set_speedup(2.0), c)
+    assert not d.accepted and d.phase is Phase.RUNNING and d.action is None
+    assert "SET_SPEEDUP refused" in d.message and str(sorted(here)) in d.message
 
 
 def test_set_info_pattern_maps_the_wire_enum():
