@@ -94,3 +94,82 @@ def test_viewer_shows_the_demo_and_its_refusals(demo_viewer_url, browser):  # no
     page.get_by_role("button", name="Set scenario").click()
     page.get_by_text("SET_SCENARIO refused").first.wait_for()
     page.get_by_text("HOLD first").first.wait_for()  # the demo is RUNNING: pause, then switch
+
+
+def _service_bus(endpoint: str):
+    """The test's own Zenoh session on the demo's bus: it reads what the service says."""
+    from gcs.links.bus_config import BusConfig
+    from gcs.links.zenoh_bus import ZenohBus
+    bus = ZenohBus(BusConfig(swarm="webdemo", connect=(endpoint,))).open()
+    bus.subscribe_service_status()
+    bus.subscribe_telemetry()
+    return bus
+
+
+def _slot_error_m(bus, follower: int, d_enu_m) -> float:
+    """|p_i - (p_1 + d_i)| from telemetry, the leader's position carried to the follower's
+    sample time by its velocity (the two vehicles publish at their own instants)."""
+    import math
+    telem = bus.latest_telemetry()
+    lead, f = telem.get(1), telem.get(follower)
+    if lead is None or f is None:
+        return math.inf
+    dt = f.t_sim_s - lead.t_sim_s
+    return math.dist(f.p_enu_m, [p + v * dt + d for p, v, d in zip(lead.p_enu_m, lead.v_enu_m_s, d_enu_m)])
+
+
+def test_panel_controls_act_on_the_demo_service(demo, demo_viewer_url, browser):  # noqa: F811
+    from gcs.links.codec import WireMode
+    from gcs.links.status_codec import ServicePhase
+    from gcs.links.zenoh_bus import poll_until
+    from tests.browser.test_viewer import set_number
+
+    bus = _service_bus(demo)
+    try:
+        def phase():
+            st = bus.latest_service_status()
+            return None if st is None else st.phase
+
+        def wait_phase(want: ServicePhase, timeout_s: float = DEADLINE_S) -> None:
+            assert poll_until(lambda: phase() is want, timeout_s, 0.05), \
+                f"the service's phase stayed {phase()!r}, expected {want.name}"
+
+        page = browser.new_page(viewport={"width": 1400, "height": 900})
+        page.set_default_timeout(120_000)  # vehicles start, connect and warm up first
+        page.goto(demo_viewer_url)
+        page.get_by_text(f"{N_VEHICLES} (1 leader, {N_VEHICLES - 1} followers)").wait_for()
+        wait_phase(ServicePhase.RUNNING, 120.0)  # the demo arms, takes off and starts by itself
+        page.get_by_text("Service phase: running").wait_for()
+        page.set_default_timeout(DEADLINE_S * 1000)
+
+        # 1. pause and resume: the service's own status says so
+        page.get_by_role("button", name="Pause (hold)").click()
+        wait_phase(ServicePhase.HELD)
+        page.get_by_text("HOLD accepted").first.wait_for()
+        page.get_by_role("button", name="Resume").click()
+        wait_phase(ServicePhase.RUNNING)
+        page.get_by_text("RESUME accepted").first.wait_for()
+
+        # 2. a new slot for follower 2: the service takes it, and follower 2 flies there
+        new_d = (3.0, 0.0, 2.0)
+        assert bus.latest_service_status().slot(2) != pytest.approx(new_d)
+        page.get_by_label("Follower", exact=True).click()
+        page.get_by_role("option", name="2", exact=True).click()
+        set_number(page, "Offset east (m)", new_d[0])
+        set_number(page, "Offset north (m)", new_d[1])
+        set_number(page, "Offset up (m)", new_d[2])
+        page.get_by_role("button", name="Apply offset").click()
+        assert poll_until(lambda: bus.latest_service_status().slot(2) == pytest.approx(new_d),
+                          DEADLINE_S, 0.05), f"slot(2) stayed {bus.latest_service_status().slot(2)}"
+        page.get_by_text("SET_OFFSET accepted").first.wait_for()
+        assert poll_until(lambda: _slot_error_m(bus, 2, new_d) < 0.3, DEADLINE_S, 0.05), \
+            f"follower 2 is {_slot_error_m(bus, 2, new_d):.3f} m from its new slot"
+
+        # 3. land: the service says LANDING and the vehicles report LAND
+        page.get_by_role("button", name="Land all").click()
+        wait_phase(ServicePhase.LANDING)
+        assert poll_until(lambda: all(t.mode is WireMode.LAND for t in bus.latest_telemetry().values())
+                          and len(bus.latest_telemetry()) == N_VEHICLES, DEADLINE_S, 0.05), \
+            {s: t.mode.name for s, t in bus.latest_telemetry().items()}
+    finally:
+        bus.close()
