@@ -210,6 +210,8 @@ def test_vanished_vehicle_is_reported_lost_and_pending_calls_raise():
         th.join(WAIT_S)
         assert not th.is_alive() and isinstance(out.get("error"), LinkLost), out
         assert not link.connected
+        # the callback fires on the receive thread just after waiters are woken: poll for it
+        _wait_for(lambda: len(events) >= 2, "the lost callback")
         assert events == [(8, True), (8, False)]
         with pytest.raises(LinkLost):
             link.arm()
