@@ -230,6 +230,7 @@ def test_a_paused_vehicle_is_lost_then_found_again():
         finally:
             os.kill(v.pid, signal.SIGCONT)
         link.wait_connected(WAIT_S)
+        _wait_for(lambda: len(events) >= 3, "the found-again callback")  # fires after waiters wake
         assert events == [(11, True), (11, False), (11, True)]
         assert link.arm().result == mav.MAV_RESULT_ACCEPTED
 
