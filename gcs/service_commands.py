@@ -52,12 +52,12 @@ from gcs.control.formation import Formation
 from gcs.control.references import Reference
 from gcs.links.codec import InfoPattern as WireInfo
 from gcs.links.command_codec import Command, CommandCode, ReplyStatus
+from vehicles.param_table import MAX_SPEEDUP  # the vehicles' SIM_SPEEDUP bound, defined once
 
 __all__ = ["Phase", "ActionKind", "Action", "CommandContext", "Decision", "decide", "MIN_SLOT_GAP_M",
            "ScenarioResolver", "MAX_SPEEDUP"]
 
 MIN_SLOT_GAP_M = 0.5  # a new slot closer than this to another agent's slot is refused
-MAX_SPEEDUP = 50.0  # the vehicles' SIM_SPEEDUP bound (vehicles.param_table.MAX_SPEEDUP)
 
 
 class Phase(enum.Enum):

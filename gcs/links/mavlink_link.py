@@ -217,12 +217,7 @@ class MavlinkLink:
         if not (is_real(sim_rate) and math.isfinite(sim_rate) and sim_rate > 0.0):
             raise ValueError(f"sim rate must be a finite number > 0, got {sim_rate!r}")
         with self._cond:
-            old = self._clock
-            fresh = SimClockEstimator(self.config.timesync_window, float(sim_rate))
-            if old._samples:  # noqa: SLF001 - same package, read-only
-                mid, sim, rtt = old._samples[-1]
-                fresh.add(mid - rtt / 2.0, sim, mid + rtt / 2.0)
-            self._clock = fresh
+            self._clock.restart(float(sim_rate))
             self._cond.notify_all()
 
     def sim_time_now_estimate(self) -> float | None:

@@ -226,6 +226,18 @@ class SimClockEstimator:
         self._min_span_s = min_rate_span_s
         self._rate_window_s = rate_window_s
 
+    def restart(self, rate_hint: float) -> None:
+        """The clock's rate changed to ``rate_hint``: forget the rate fit and keep only the
+        newest TIMESYNC exchange (sim time is continuous, so it still anchors the offset)."""
+        if not (math.isfinite(rate_hint) and rate_hint > 0.0):
+            raise ValueError(f"rate_hint must be a finite number > 0, got {rate_hint!r}")
+        newest = self._samples[-1] if self._samples else None
+        self._samples.clear()
+        if newest is not None:
+            self._samples.append(newest)
+        self._stamps.clear()
+        self._rate_hint = rate_hint
+
     def add(self, t_send_s: float, sim_s: float, t_recv_s: float) -> float:
         """Add one TIMESYNC exchange; returns its round-trip time (s)."""
         rtt = t_recv_s - t_send_s
