@@ -20,6 +20,20 @@ Modes (:class:`FlightMode`):
   ``offboard_timeout_s`` (setpoints must stream first, as in PX4). Setpoints are applied only
   in OFFBOARD; while armed in HOLD they are refused but remembered, so the switch can follow.
 
+Timed setpoints (``timed_setpoints`` = 1, parameter ``COM_OF_TIMED``; off by default, so a
+ground station's own timestamps mean nothing here, as on PX4): a setpoint whose ``stamp_s``
+(the MAVLink message's time field, read as this vehicle's simulated time) lies ahead of the
+clock by at most ``offboard_timeout_s`` is accepted at once but applied at the first
+physics step at or after its stamp, exactly as a lock-step simulation applies u_k at t_k
+(:mod:`sitl.offline`); one stamped now, in the past, or too far ahead applies on arrival.
+A controller that samples the state a little before t_k, predicts it to t_k and sends u_k
+stamped t_k then sees its input act at t_k, whatever its solve and link times were. Up to
+``_MAX_PENDING`` setpoints wait, in stamp order; a newer one for the same stamp replaces it.
+
+P4 samples on the absolute grid of simulated time (multiples of its sample time, like the
+telemetry streams), so its phase relative to a controller's step grid does not depend on
+when OFFBOARD was entered.
+
 Failsafes (:class:`Failsafe`): offboard setpoints older than ``offboard_timeout_s`` in OFFBOARD
 -> HOLD where the vehicle is; once a ground station has been heard, silence for longer than
 ``gcs_timeout_s`` while flying -> LAND. A failsafe stays reported until a mode command or
@@ -86,6 +100,7 @@ class AutopilotConfig:
     kd_xy: float = 1.0
     kd_z: float = 0.0
     max_tilt_rad: float = math.radians(45.0)  # attitude setpoints beyond this are refused
+    timed_setpoints: int = 0  # 1: a setpoint stamped ahead of the clock waits for its stamp (COM_OF_TIMED)
     attitude_mpc: AttitudeMpcConfig = field(default_factory=AttitudeMpcConfig)
 
     def __post_init__(self) -> None:
@@ -103,6 +118,8 @@ class AutopilotConfig:
             raise ValueError("AutopilotConfig.takeoff_altitude_m exceeds max_takeoff_altitude_m")
         if self.land_speed_m_s > self.max_speed_down_m_s:
             raise ValueError("AutopilotConfig.land_speed_m_s exceeds max_speed_down_m_s")
+        if self.timed_setpoints not in (0, 1):
+            raise ValueError(f"AutopilotConfig.timed_setpoints must be 0 or 1, got {self.timed_setpoints!r}")
         if not 0.0 < self.max_tilt_rad < math.pi / 2:
             raise ValueError(f"AutopilotConfig.max_tilt_rad must be in (0, pi/2), got {self.max_tilt_rad!r}")
         if not isinstance(self.attitude_mpc, AttitudeMpcConfig):
@@ -118,6 +135,8 @@ class AutopilotConfig:
 _LANDED_AFTER_S = 0.5  # on the ground this long outside LAND -> ON_GROUND (idle in HOLD)
 _REJECT_EVENT_PERIOD_S = 1.0  # at most one STATUSTEXT per rejection reason per this long
 _MAX_EVENTS = 200  # undrained events beyond this are dropped (oldest first)
+_MAX_PENDING = 4  # timed setpoints waiting for their stamp
+_STAMP_TOL_S = 1e-6  # a stamp within this of a physics step is that step (ms stamps, 4 ms steps)
 
 
 class Autopilot:
@@ -152,6 +171,9 @@ class Autopilot:
         # offboard
         self._setpoint: RotorSetpoint | AttitudeSetpoint | None = None
         self._setpoint_t: float | None = None
+        self._setpoint_stamp: float | None = None
+        self._pending: list[tuple[float, RotorSetpoint | AttitudeSetpoint]] = []  # timed, by stamp
+        self.late_setpoints = 0  # timed setpoints that arrived at or after their stamp
         # ground station
         self._gcs_t: float | None = None
         self._gcs_lost_latched = False
@@ -221,6 +243,8 @@ class Autopilot:
         if not self._armed:
             self._landed = LandedState.ON_GROUND if self._on_ground else LandedState.IN_AIR
             return np.zeros(4)
+        if self._pending:
+            self._apply_due(t_s)
         self._check_failsafes(t_s)
         if self._mode is FlightMode.OFFBOARD:
             return self._run_offboard(t_s, state, rotor_rad_s)
@@ -314,15 +338,46 @@ class Autopilot:
         else:
             sp = AttitudeSetpoint(frames.quat_normalize(np.array(sp.q_wxyz_enu_flu, dtype=float).reshape(4)),
                                   float(sp.thrust_n))
+        if self._mode not in (FlightMode.OFFBOARD, FlightMode.HOLD):
+            return self._deny(t_s, f"setpoint rejected: not in OFFBOARD (mode {self._mode.name})")
+        at = sp.stamp_s
+        if self.config.timed_setpoints and at is not None:
+            if t_s < at - _STAMP_TOL_S <= t_s + self.config.offboard_timeout_s:
+                self._pending = [(a, q) for a, q in self._pending if abs(a - at) > _STAMP_TOL_S]
+                self._pending.append((at, sp))
+                self._pending.sort(key=lambda e: e[0])
+                del self._pending[:-_MAX_PENDING]
+                self._setpoint_t = t_s  # the stream is alive (offboard loss failsafe)
+                if self._mode is FlightMode.HOLD:
+                    return Reply(CommandResult.DENIED, "not in OFFBOARD: not applied (remembered for the switch)")
+                return Reply(CommandResult.ACCEPTED, f"applied at t = {at:.3f} s")
+            last = self._setpoint_stamp if self._setpoint_stamp is not None else -math.inf
+            if at <= t_s + _STAMP_TOL_S and at > last + _STAMP_TOL_S:
+                self.late_setpoints += 1  # a new stamp already due: it arrived late (a re-send is not)
+        return self._take(t_s, sp)
+
+    def _take(self, t_s: float, sp: RotorSetpoint | AttitudeSetpoint) -> Reply:
+        """Make ``sp`` the current setpoint (OFFBOARD) or remember it for the switch (HOLD)."""
+        self._setpoint_stamp = sp.stamp_s
         if self._mode is FlightMode.OFFBOARD:
             if type(sp) is not type(self._setpoint):
                 self._next_solve_t = None  # the next update solves P4 at once
             self._setpoint, self._setpoint_t = sp, t_s
             return Reply(CommandResult.ACCEPTED)
-        if self._mode is FlightMode.HOLD:
-            self._setpoint, self._setpoint_t = sp, t_s  # remembered so OFFBOARD can be entered
-            return Reply(CommandResult.DENIED, "not in OFFBOARD: not applied (remembered for the switch)")
-        return self._deny(t_s, f"setpoint rejected: not in OFFBOARD (mode {self._mode.name})")
+        self._setpoint, self._setpoint_t = sp, t_s  # HOLD: remembered so OFFBOARD can be entered
+        return Reply(CommandResult.DENIED, "not in OFFBOARD: not applied (remembered for the switch)")
+
+    def _apply_due(self, t_s: float) -> None:
+        """Timed setpoints whose stamp has come: the latest of them becomes the setpoint (in a
+        mode that no longer takes setpoints they are dropped)."""
+        due = [sp for at, sp in self._pending if at <= t_s + _STAMP_TOL_S]
+        if not due:
+            return
+        self._pending = [(at, sp) for at, sp in self._pending if at > t_s + _STAMP_TOL_S]
+        if self._mode in (FlightMode.OFFBOARD, FlightMode.HOLD) and self._armed:
+            received = self._setpoint_t
+            self._take(t_s, due[-1])
+            self._setpoint_t = received if received is not None else t_s
 
     def _setpoint_problem(self, sp: RotorSetpoint | AttitudeSetpoint) -> str:
         p = self.params
@@ -430,10 +485,11 @@ class Autopilot:
         self._held_omega = np.asarray(res.omega_cmd_rad_s, dtype=float).copy()
 
     def _due(self, t_s: float) -> bool:
-        """Whether P4 samples now; its output is held between samples (zero-order hold)."""
+        """Whether P4 samples now; its output is held between samples (zero-order hold). After a
+        sample off the grid (at once on a new kind of setpoint) the next is on the grid again."""
         if self._next_solve_t is not None and t_s < self._next_solve_t - 1e-6:
             return False
-        self._next_solve_t = t_s + self._sample_s
+        self._next_solve_t = (math.floor(t_s / self._sample_s + 1e-6) + 1) * self._sample_s
         return True
 
     def _check_failsafes(self, t_s: float) -> None:
@@ -482,7 +538,8 @@ class Autopilot:
         self._armed = False
         self._mode = FlightMode.HOLD
         self._failsafe = Failsafe.NONE
-        self._setpoint = self._setpoint_t = None
+        self._setpoint = self._setpoint_t = self._setpoint_stamp = None
+        self._pending = []
         self._takeoff_target_enu_m = None
         self.hold_target_enu_m = None
         self._held_omega = np.zeros(4)

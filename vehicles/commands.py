@@ -89,17 +89,24 @@ class Land:
 
 @dataclass(frozen=True, slots=True)
 class RotorSetpoint:
-    """Four rotor speeds in rad/s (rotor numbering of eq. (3)-(4)), applied as they are."""
+    """Four rotor speeds in rad/s (rotor numbering of eq. (3)-(4)), applied as they are.
+
+    ``stamp_s``: the sender's timestamp in seconds (MAVLink ``time_usec``), None if it had
+    none. Only a vehicle with timed setpoints on (``COM_OF_TIMED``) reads it, as the
+    simulated time to apply the setpoint at (see :class:`vehicles.autopilot.Autopilot`)."""
 
     omega_rad_s: np.ndarray
+    stamp_s: float | None = None
 
 
 @dataclass(frozen=True, slots=True)
 class AttitudeSetpoint:
-    """Attitude (body FLU -> world ENU, wxyz) and total thrust in N, tracked by P4."""
+    """Attitude (body FLU -> world ENU, wxyz) and total thrust in N, tracked by P4.
+    ``stamp_s`` as for :class:`RotorSetpoint` (MAVLink ``time_boot_ms``)."""
 
     q_wxyz_enu_flu: np.ndarray
     thrust_n: float
+    stamp_s: float | None = None
 
 
 Command = Arm | SetMode | Takeoff | Land | RotorSetpoint | AttitudeSetpoint

@@ -367,7 +367,7 @@ class MavlinkDecoder:
         if not all(0.0 <= v <= 1.0 for v in c):
             return BadSetpoint(SetpointProblem.OUT_OF_RANGE, f"rotor out of [0, 1]: {max(c, key=lambda v: abs(v - 0.5)):.3g}")
         w = self.params.omega_max_rad_s
-        return Setpoint(RotorSetpoint(np.array([v * w for v in c])))
+        return Setpoint(RotorSetpoint(np.array([v * w for v in c]), m.time_usec * 1e-6 or None))  # 0: no stamp
 
     def _attitude_setpoint(self, m) -> Inbound:
         mask = int(m.type_mask)
@@ -388,7 +388,7 @@ class MavlinkDecoder:
         if not 0.0 <= thrust <= 1.0:
             return BadSetpoint(SetpointProblem.OUT_OF_RANGE, f"thrust {thrust:.3g} out of [0, 1]")
         q_enu_flu = frames.quat_ned_frd_to_enu_flu(q)
-        return Setpoint(AttitudeSetpoint(q_enu_flu, thrust * self.params.thrust_max_n))
+        return Setpoint(AttitudeSetpoint(q_enu_flu, thrust * self.params.thrust_max_n, m.time_boot_ms * 1e-3 or None))
 
 
 def _text(v) -> str:

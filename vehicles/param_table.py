@@ -46,6 +46,7 @@ _AP_NAMES = {
     "land_disarm_delay_s": "COM_DISARM_LAND", "idle_omega_rad_s": "AP_IDLE_OMEGA",
     "max_speed_xy_m_s": "MPC_XY_VEL_MAX", "max_speed_up_m_s": "MPC_Z_VEL_MAX_UP",
     "max_speed_down_m_s": "MPC_Z_VEL_MAX_DN", "max_tilt_rad": "AP_TILT_MAX_RAD",
+    "timed_setpoints": "COM_OF_TIMED",
 }
 _P4_NAMES = {
     "sample_s": "P4_SAMPLE_S", "horizon": "P4_HORIZON", "q_angle": "P4_Q", "p_angle": "P4_P",
@@ -53,7 +54,7 @@ _P4_NAMES = {
     "eps_abs": "P4_EPS_ABS", "eps_rel": "P4_EPS_REL", "max_iter": "P4_MAX_ITER",
 }
 RUNTIME_WRITABLE = frozenset({"COM_OF_LOSS_T", "COM_DL_LOSS_T", "MIS_TAKEOFF_ALT", "MPC_LAND_SPEED",
-                              "COM_DISARM_LAND", "SIM_SPEEDUP"})
+                              "COM_DISARM_LAND", "SIM_SPEEDUP", "COM_OF_TIMED"})
 SPEEDUP_PARAM = "SIM_SPEEDUP"
 MAX_SPEEDUP = 50.0  # beyond this a 250 Hz plant cannot keep up on one core anyway
 _AXES = ("_R", "_P", "_Y")
