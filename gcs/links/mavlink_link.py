@@ -184,6 +184,12 @@ class MavlinkLink:
         assert snap is not None
         return snap
 
+    def telemetry_at(self, t_sim_s: float) -> VehicleTelemetry | None:
+        """The sample stamped ``t_sim_s`` (on the vehicle's 50 Hz grid) if it came in the last
+        ~1.3 s of messages, else None (a lost datagram, or too old)."""
+        with self._cond:
+            return self._telemetry.snapshot(at_s=t_sim_s)
+
     def last_message(self, name: str) -> mav.MAVLink_message | None:
         """The latest raw message of a type from the vehicle (e.g. "SYS_STATUS"), for diagnostics."""
         with self._cond:

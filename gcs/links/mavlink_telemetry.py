@@ -111,9 +111,13 @@ class TelemetryStore:
     the link guards it with its own lock). Decoding into ENU happens in ``snapshot``,
     i.e. only when someone asks, so a link receiving 200 messages/s costs little."""
 
+    HISTORY = 64  # position/attitude messages kept per stream (1.3 s at 50 Hz): see ``snapshot(at_s=)``
+
     def __init__(self, sysid: int) -> None:
         self.sysid = sysid
         self._msgs: dict[str, Any] = {}
+        self._pos_hist: deque[tuple[float, Any]] = deque(maxlen=self.HISTORY)
+        self._att_hist: deque[tuple[float, Any]] = deque(maxlen=self.HISTORY)
         self._t_pos_s = -math.inf
         self._t_att_s = -math.inf
         self._wall_pos_s = -math.inf
@@ -129,6 +133,7 @@ class TelemetryStore:
         self._msgs[name] = msg
         if name == "LOCAL_POSITION_NED":
             self._t_pos_s, self._wall_pos_s = msg.time_boot_ms / 1000.0, wall_s
+            self._pos_hist.append((self._t_pos_s, msg))
             return True
         if name in ("ATTITUDE", "ATTITUDE_QUATERNION"):
             if name == "ATTITUDE_QUATERNION":
@@ -138,8 +143,11 @@ class TelemetryStore:
             t = msg.time_boot_ms / 1000.0
             # Both carry the same attitude; at equal stamps prefer the quaternion (no gimbal lock).
             if t > self._t_att_s or (t == self._t_att_s and name == "ATTITUDE_QUATERNION"):
+                if t == self._t_att_s and self._att_hist:
+                    self._att_hist.pop()
                 self._t_att_s, self._wall_att_s = t, wall_s
                 self._msgs["_attitude"] = msg
+                self._att_hist.append((t, msg))
             return True
         return False
 
@@ -160,12 +168,23 @@ class TelemetryStore:
             return (g.alt - g.relative_alt) / 1000.0
         return None
 
-    def snapshot(self) -> VehicleTelemetry | None:
-        """The current ENU/FLU snapshot, or None until every core stream has been seen."""
+    def snapshot(self, at_s: float | None = None) -> VehicleTelemetry | None:
+        """The current ENU/FLU snapshot, or None until every core stream has been seen.
+
+        ``at_s``: the sample stamped at that simulated time instead (position and attitude
+        of that stamp, the other streams as they are now; the vehicle streams on one absolute
+        grid, so a stamp on it exists), or None if it is not in the last ``HISTORY`` messages."""
         if not math.isfinite(self.t_sim_s):
             return None
         m = self._msgs
         pos, att, hb = m["LOCAL_POSITION_NED"], m["_attitude"], m["HEARTBEAT"]
+        t_snap = self.t_sim_s
+        if at_s is not None:
+            pos = next((msg for t, msg in reversed(self._pos_hist) if abs(t - at_s) < 5e-4), None)
+            att = next((msg for t, msg in reversed(self._att_hist) if abs(t - at_s) < 5e-4), None)
+            if pos is None or att is None:
+                return None
+            t_snap = pos.time_boot_ms / 1000.0
         if att.get_type() == "ATTITUDE_QUATERNION":
             q_enu = frames.quat_ned_frd_to_enu_flu([att.q1, att.q2, att.q3, att.q4])
             euler = frames.quat_to_euler(q_enu)
@@ -186,7 +205,7 @@ class TelemetryStore:
             battery = int(sys_status.battery_remaining)
         return VehicleTelemetry(
             sysid=self.sysid,
-            t_sim_s=self.t_sim_s,
+            t_sim_s=t_snap,
             p_enu_m=frames.ned_to_enu([pos.x, pos.y, pos.z]),
             v_enu_m_s=frames.ned_to_enu([pos.vx, pos.vy, pos.vz]),
             euler_rad=np.array(euler, dtype=float),
