@@ -40,7 +40,7 @@ from vehicles.params import QuadParams  # noqa: E402
 
 __all__ = [
     "mav", "COMPONENT_ID", "FORCE_ARM_MAGIC", "GeoOrigin", "DEFAULT_ORIGIN", "px4_custom_mode",
-    "flight_mode_from_px4", "Snapshot", "TelemetryEncoder", "MavlinkDecoder", "STREAMABLE",
+    "flight_mode_from_px4", "Snapshot", "TelemetryEncoder", "MavlinkDecoder", "STREAMABLE", "P4_SOLVE_NAME",
     "Malformed", "UnknownMessage", "GcsHeartbeat", "CommandRequest", "Setpoint", "BadSetpoint", "SetpointProblem",
     "SetInterval", "GetInterval", "TakeoffRequest", "RequestMessage", "Unsupported", "Invalid", "ParamList",
     "ParamRead", "ParamSet", "TimesyncRequest", "LegacySetMode", "MissionListRequest", "MAV_RESULT_OF",
@@ -49,6 +49,9 @@ __all__ = [
 COMPONENT_ID = mav.MAV_COMP_ID_AUTOPILOT1
 FORCE_ARM_MAGIC = 21196  # param2 of MAV_CMD_COMPONENT_ARM_DISARM that forces (dis)arming
 SOFTWARE_VERSION = (0, 1, 0)
+# NAMED_VALUE_FLOAT.name of the attitude MPC's (P4) solve time, ms: the median of the solves since
+# the previous message, NaN when P4 did not run (disarmed, rotor setpoints). char[10] on the wire.
+P4_SOLVE_NAME = "P4_MS"
 
 # PX4 custom mode (px4_custom_mode.h): main modes and AUTO sub-modes.
 _PX4_MAIN_AUTO, _PX4_MAIN_OFFBOARD = 4, 6
@@ -411,6 +414,7 @@ class Snapshot:
     home_enu_m: np.ndarray
     load_permille: int
     errors: tuple[int, int, int, int]  # comm (malformed), setpoints, unknown msgs, commands/params
+    p4_solve_ms: float = math.nan  # median P4 solve time since the last P4_SOLVE_NAME message; NaN: none
 
 
 class TelemetryEncoder:
@@ -431,6 +435,7 @@ class TelemetryEncoder:
             mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._extended_sys_state,
             mav.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS: self._actuator_outputs,
             mav.MAVLINK_MSG_ID_SYSTEM_TIME: self._system_time,
+            mav.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT: self._p4_solve_time,
             mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
         }
 
@@ -504,6 +509,9 @@ class TelemetryEncoder:
     def _system_time(self, s: Snapshot):
         return mav.MAVLink_system_time_message(round(s.unix_time_s * 1e6), _ms(s.t_s))
 
+    def _p4_solve_time(self, s: Snapshot):
+        return mav.MAVLink_named_value_float_message(_ms(s.t_s), P4_SOLVE_NAME.encode("ascii"), s.p4_solve_ms)
+
     def _autopilot_version(self, s: Snapshot):
         major, minor, patch = SOFTWARE_VERSION
         version = (major << 24) | (minor << 16) | (patch << 8) | 255  # 255: FIRMWARE_VERSION_TYPE_OFFICIAL
@@ -536,7 +544,7 @@ STREAMABLE = frozenset({
     mav.MAVLINK_MSG_ID_HEARTBEAT, mav.MAVLINK_MSG_ID_ATTITUDE, mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
     mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
     mav.MAVLINK_MSG_ID_HOME_POSITION, mav.MAVLINK_MSG_ID_SYS_STATUS, mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
-    mav.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS, mav.MAVLINK_MSG_ID_SYSTEM_TIME,
+    mav.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS, mav.MAVLINK_MSG_ID_SYSTEM_TIME, mav.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT,
 })
 
 

@@ -30,7 +30,9 @@ endpoint, always. Each message is encoded once and sent to every peer.
 Bad input is rejected, counted and reported (STATUSTEXT, at most one per kind per second),
 never applied. Counters ride on SYS_STATUS: errors_comm = malformed datagrams (bad CRC,
 bad prefix, truncated), errors_count1 = rejected setpoints, errors_count2 = unknown message
-ids, errors_count3 = denied commands and rejected parameter sets.
+ids, errors_count3 = denied commands and rejected parameter sets. NAMED_VALUE_FLOAT "P4_MS"
+(10 Hz) carries the median solve time of the attitude MPC (P4) since the previous one, NaN when
+P4 did not run, so a ground station can log the onboard controller's cost.
 """
 
 from __future__ import annotations
@@ -42,8 +44,10 @@ import math
 import select
 import signal
 import socket
+import statistics
 import sys
 import time
+from collections import deque
 from typing import Iterable
 
 import numpy as np
@@ -69,6 +73,7 @@ WAKE_STEPS = 5  # physics runs in batches of this many steps (20 ms: the 50 Hz s
 REPORT_PERIOD_S = 1.0  # at most one STATUSTEXT per kind of bad input per this (wall)
 STATS_PERIOD_S = 5.0  # real-time factor and CPU measured over this (wall)
 LOG_STATS_EVERY = 12  # ... and logged every this many periods (or at once when lagging)
+P4_WINDOW = 1024  # P4 solve times kept for the next P4_MS message (bounds memory when it is off)
 DEFAULT_INTERVALS_S = {
     mav.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
     mav.MAVLINK_MSG_ID_ATTITUDE: 0.02,
@@ -80,6 +85,7 @@ DEFAULT_INTERVALS_S = {
     mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 0.2,
     mav.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS: 0.1,
     mav.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
+    mav.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT: 0.1,  # P4_MS: the attitude MPC's median solve time
 }
 
 
@@ -137,6 +143,8 @@ class VehicleProcess:
         self._last_report: dict[str, float] = {}
         self._stop = False
         self._load_permille = 0
+        self._last_p4 = None  # the autopilot's latest P4 result, to see a new one
+        self._p4_solve_s: deque[float] = deque(maxlen=P4_WINDOW)  # solve times since the last P4_MS
         # Streams sit on the absolute step grid (multiples of their interval), so every vehicle of
         # a swarm that shares the epoch samples its 50 Hz state at the same simulated instants.
         self._streams = [_Stream(mid, _ticks(s), _ticks(s), -(-(self._tick + 1) // _ticks(s)) * _ticks(s))
@@ -219,15 +227,21 @@ class VehicleProcess:
         plant.step(cmd, DT_S)
         self._tick += 1
         self._view = plant.view()
+        res = ap.last_attitude_result
+        if res is not self._last_p4:  # a new P4 sample (HOLD, TAKEOFF, LAND and OFFBOARD attitude run it)
+            self._last_p4 = res
+            if res is not None:
+                self._p4_solve_s.append(res.solve_time_s)
         self._flush_events()
         if self._tick >= self._next_due:
             self._emit_streams()
 
     def _snapshot(self) -> mio.Snapshot:
         ap, c = self.autopilot, self._counters
+        p4_ms = 1e3 * statistics.median(self._p4_solve_s) if self._p4_solve_s else math.nan
         return mio.Snapshot(self.t_s, self.epoch_unix_s + self.t_s, self._view, self.plant.rotor_rad_s,
                             ap.armed, ap.mode, ap.landed_state, ap.failsafe, ap.home_enu_m,
-                            self._load_permille, (c.malformed, c.setpoints, c.unknown, c.commands))
+                            self._load_permille, (c.malformed, c.setpoints, c.unknown, c.commands), p4_ms)
 
     def _emit_streams(self) -> None:
         snap = self._snapshot() if self._targets else None  # nobody listening: encode nothing
@@ -236,6 +250,8 @@ class VehicleProcess:
             if s.ticks and s.next_tick <= self._tick:
                 if snap is not None:
                     self._send(self._encoder.encode(s.msg_id, snap))
+                if s.msg_id == mav.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT:
+                    self._p4_solve_s.clear()  # the next P4_MS is the median since this one (sent or not)
                 s.next_tick = max(s.next_tick + s.ticks, self._tick + 1)
             if s.ticks:
                 nxt = min(nxt, s.next_tick)

@@ -22,9 +22,10 @@ from typing import Any
 
 import numpy as np
 
+from gcs.links.mavlink_types import text_of
 from vehicles import frames
 from vehicles.autopilot import FlightMode, LandedState
-from vehicles.mavlink_io import flight_mode_from_px4, mav, px4_custom_mode
+from vehicles.mavlink_io import P4_SOLVE_NAME, flight_mode_from_px4, mav, px4_custom_mode
 
 __all__ = ["FlightMode", "LandedState", "VehicleTelemetry", "TelemetryStore", "SimClockEstimator",
            "parse_flight_mode", "px4_main_sub", "mode_from_custom_mode"]
@@ -76,6 +77,9 @@ class VehicleTelemetry:
     ``rotor_rad_s`` is None until ACTUATOR_OUTPUT_STATUS is seen; ``mode`` is None for
     a mode mavswarm does not know; ``landed_state`` None until EXTENDED_SYS_STATE (or when
     it says UNDEFINED); ``home_amsl_m`` None until HOME_POSITION or GLOBAL_POSITION_INT.
+    ``p4_solve_ms`` is the latest NAMED_VALUE_FLOAT "P4_MS": the onboard attitude MPC's
+    median solve time (ms) over the vehicle's last 0.1 s; NaN when P4 did not run there,
+    None until the message is seen.
     """
 
     sysid: int
@@ -93,12 +97,15 @@ class VehicleTelemetry:
     battery_remaining_pct: int | None
     home_amsl_m: float | None
     received_wall_s: float
+    p4_solve_ms: float | None = None
 
     def __post_init__(self) -> None:
         if not 1 <= int(self.sysid) <= 255:
             raise ValueError(f"VehicleTelemetry.sysid must be in 1..255, got {self.sysid!r}")
         if not math.isfinite(self.t_sim_s):
             raise ValueError(f"VehicleTelemetry.t_sim_s must be finite, got {self.t_sim_s!r}")
+        if self.p4_solve_ms is not None and not (float(self.p4_solve_ms) >= 0.0 or math.isnan(self.p4_solve_ms)):
+            raise ValueError(f"VehicleTelemetry.p4_solve_ms must be >= 0, NaN or None, got {self.p4_solve_ms!r}")
         for name in ("p_enu_m", "v_enu_m_s", "euler_rad", "w_flu_rad_s"):
             object.__setattr__(self, name, _frozen_array(getattr(self, name), (3,), name))
         object.__setattr__(self, "q_wxyz", _frozen_array(self.q_wxyz, (4,), "q_wxyz"))
@@ -126,6 +133,10 @@ class TelemetryStore:
     def update(self, msg: Any, wall_s: float) -> bool:
         """Keep ``msg`` if it is a stream we track; True when position/attitude advanced."""
         name = msg.get_type()
+        if name == "NAMED_VALUE_FLOAT":
+            if text_of(msg.name) == P4_SOLVE_NAME:
+                self._msgs["_p4"] = msg
+            return False
         if name not in ("HEARTBEAT", "ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED",
                         "EXTENDED_SYS_STATE", "ACTUATOR_OUTPUT_STATUS", "SYS_STATUS",
                         "HOME_POSITION", "GLOBAL_POSITION_INT"):
@@ -219,6 +230,7 @@ class TelemetryStore:
             battery_remaining_pct=battery,
             home_amsl_m=self.home_amsl_m,
             received_wall_s=max(self._wall_pos_s, self._wall_att_s),
+            p4_solve_ms=float(m["_p4"].value) if "_p4" in m else None,
         )
 
 

@@ -55,6 +55,21 @@ def test_store_decodes_ned_frd_into_enu_flu():
         snap.p_enu_m[0] = 1.0  # a snapshot is read-only
 
 
+
+def test_store_keeps_the_latest_p4_solve_time():
+    store = TelemetryStore(sysid=2)
+    store.update(mav.MAVLink_heartbeat_message(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, 1, 4 << 16, 4, 3), 1.0)
+    store.update(mav.MAVLink_local_position_ned_message(1500, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0), 1.0)
+    store.update(mav.MAVLink_attitude_quaternion_message(1500, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0), 1.0)
+    assert store.snapshot().p4_solve_ms is None  # not seen yet
+    assert not store.update(mav.MAVLink_named_value_float_message(1500, b"OTHER", 9.0), 1.0)
+    assert store.snapshot().p4_solve_ms is None  # another name is not P4's
+    store.update(mav.MAVLink_named_value_float_message(1500, b"P4_MS", math.nan), 1.0)
+    assert math.isnan(store.snapshot().p4_solve_ms)  # P4 did not run in that window
+    store.update(mav.MAVLink_named_value_float_message(1600, b"P4_MS", 1.25), 1.1)
+    assert store.snapshot().p4_solve_ms == 1.25
+
+
 def test_sim_clock_estimator_fits_speedup_and_offset():
     est = SimClockEstimator(window=8, rate_hint=1.0)
     assert est.sim_time_at(0.0) is None and est.rtt_s is None

@@ -126,3 +126,19 @@ def test_telemetry_encoding_in_ned():
     assert hb.custom_mode == 6 << 16 and hb.base_mode == 129 and hb.system_status == mav.MAV_STATE_ACTIVE
     ss = rx.decode(bytearray(enc.encode(mav.MAVLINK_MSG_ID_SYS_STATUS, snap)))
     assert (ss.errors_comm, ss.errors_count1, ss.errors_count2, ss.errors_count3, ss.load) == (1, 2, 3, 4, 42)
+
+
+def test_p4_solve_time_encoding():
+    from vehicles.commands import Failsafe, LandedState
+    from vehicles.dynamics import DynamicsModel, initial_state, view
+
+    assert len(mio.P4_SOLVE_NAME) <= 10  # NAMED_VALUE_FLOAT.name is char[10]
+    v = view(DynamicsModel.PAPER, initial_state(DynamicsModel.PAPER, (0.0, 0.0, 1.0), 0.0))
+    enc, rx = mio.TelemetryEncoder(SYSID), mav.MAVLink(None)
+    assert enc.can_encode(mav.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT)
+    for p4_ms in (2.5, math.nan):
+        snap = mio.Snapshot(1.5, 1e9, v, np.zeros(4), True, FlightMode.HOLD, LandedState.IN_AIR, Failsafe.NONE,
+                            np.zeros(3), 0, (0, 0, 0, 0), p4_ms)
+        m = rx.decode(bytearray(enc.encode(mav.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT, snap)))
+        assert (m.time_boot_ms, m.name) == (1500, mio.P4_SOLVE_NAME)
+        assert m.value == p4_ms or (math.isnan(p4_ms) and math.isnan(m.value))
