@@ -334,10 +334,10 @@ class Autopilot:
             return self._deny(t_s, "setpoint rejected: disarmed")
         # keep a private copy: the caller may reuse its array
         if isinstance(sp, RotorSetpoint):
-            sp = RotorSetpoint(np.array(sp.omega_rad_s, dtype=float).reshape(4))
+            sp = RotorSetpoint(np.array(sp.omega_rad_s, dtype=float).reshape(4), sp.stamp_s)
         else:
             sp = AttitudeSetpoint(frames.quat_normalize(np.array(sp.q_wxyz_enu_flu, dtype=float).reshape(4)),
-                                  float(sp.thrust_n))
+                                  float(sp.thrust_n), sp.stamp_s)
         if self._mode not in (FlightMode.OFFBOARD, FlightMode.HOLD):
             return self._deny(t_s, f"setpoint rejected: not in OFFBOARD (mode {self._mode.name})")
         at = sp.stamp_s
