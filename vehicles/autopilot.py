@@ -135,7 +135,7 @@ class AutopilotConfig:
 _LANDED_AFTER_S = 0.5  # on the ground this long outside LAND -> ON_GROUND (idle in HOLD)
 _REJECT_EVENT_PERIOD_S = 1.0  # at most one STATUSTEXT per rejection reason per this long
 _MAX_EVENTS = 200  # undrained events beyond this are dropped (oldest first)
-_MAX_PENDING = 4  # timed setpoints waiting for their stamp
+_MAX_PENDING = 64  # timed setpoints waiting for their stamp (0.5 s ahead of a 100 Hz stream fits)
 _STAMP_TOL_S = 1e-6  # a stamp within this of a physics step is that step (ms stamps, 4 ms steps)
 
 
@@ -314,6 +314,9 @@ class Autopilot:
             if not self._setpoint_recent(t_s):
                 return self._deny(t_s, "OFFBOARD denied: no setpoint in the last "
                                        f"{self.config.offboard_timeout_s:g} s (stream setpoints first)")
+            if self._setpoint is None:  # only timed ones, still waiting: nothing to fly until then
+                return self._deny(t_s, "OFFBOARD denied: no setpoint applied yet (timed setpoints still "
+                                       "waiting for their stamp; send one stamped 0 first)")
             self._enter(FlightMode.OFFBOARD, "Mode OFFBOARD")
             return Reply(CommandResult.ACCEPTED)
         if mode is FlightMode.LAND:
@@ -346,7 +349,7 @@ class Autopilot:
                 self._pending = [(a, q) for a, q in self._pending if abs(a - at) > _STAMP_TOL_S]
                 self._pending.append((at, sp))
                 self._pending.sort(key=lambda e: e[0])
-                del self._pending[:-_MAX_PENDING]
+                del self._pending[_MAX_PENDING:]  # full: the furthest ahead waits no more
                 self._setpoint_t = t_s  # the stream is alive (offboard loss failsafe)
                 if self._mode is FlightMode.HOLD:
                     return Reply(CommandResult.DENIED, "not in OFFBOARD: not applied (remembered for the switch)")

@@ -283,9 +283,6 @@ def test_p4_samples_on_multiples_of_its_sample_time_after_an_off_grid_entry():
     assert grid[0] == pytest.approx(0.04, abs=1e-9)  # the next multiple, not 0.032 + 0.04
 
 
-@pytest.mark.xfail(strict=True, reason="autopilot._handle_setpoint keeps the LAST _MAX_PENDING = 4 stamps "
-                   "(del self._pending[:-_MAX_PENDING]): a stream stamped more than 4 send periods ahead "
-                   "drops every setpoint before it is due, so none is ever applied")
 def test_a_stream_stamped_further_ahead_than_the_queue_still_applies():
     sim = offboard()
 
@@ -298,9 +295,6 @@ def test_a_stream_stamped_further_ahead_than_the_queue_still_applies():
     np.testing.assert_array_equal(sim.last_cmd, np.full(4, NEW_W))  # ... but is it ever applied?
 
 
-@pytest.mark.xfail(strict=True, raises=AttributeError,
-                   reason="OFFBOARD is granted on _setpoint_recent() alone, which a pending (not yet due) timed "
-                   "setpoint satisfies while _setpoint is still None: _run_offboard then reads None.q_wxyz_enu_flu")
 def test_offboard_entered_while_the_only_setpoint_is_still_pending():
     sim = Sim()
     sim.step()
