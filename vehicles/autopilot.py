@@ -20,7 +20,7 @@ Modes (:class:`FlightMode`):
   ``offboard_timeout_s`` (setpoints must stream first, as in PX4). Setpoints are applied only
   in OFFBOARD; while armed in HOLD they are refused but remembered, so the switch can follow.
 
-Timed setpoints (``timed_setpoints`` = 1, parameter ``COM_OF_TIMED``; off by default, so a
+Timed setpoints (``timed_setpoints`` >= 1, parameter ``COM_OF_TIMED``; off by default, so a
 ground station's own timestamps mean nothing here, as on PX4): a setpoint whose ``stamp_s``
 (the MAVLink message's time field, read as this vehicle's simulated time) lies ahead of the
 clock by at most ``offboard_timeout_s`` is accepted at once but applied at the first
@@ -29,6 +29,8 @@ physics step at or after its stamp, exactly as a lock-step simulation applies u_
 A controller that samples the state a little before t_k, predicts it to t_k and sends u_k
 stamped t_k then sees its input act at t_k, whatever its solve and link times were. Up to
 ``_MAX_PENDING`` setpoints wait, in stamp order; a newer one for the same stamp replaces it.
+With ``timed_setpoints`` = 2 (lockstep) the vehicle also waits for them: see
+:meth:`Autopilot.lockstep_due`.
 
 P4 samples on the absolute grid of simulated time (multiples of its sample time, like the
 telemetry streams), so its phase relative to a controller's step grid does not depend on
@@ -100,7 +102,7 @@ class AutopilotConfig:
     kd_xy: float = 1.0
     kd_z: float = 0.0
     max_tilt_rad: float = math.radians(45.0)  # attitude setpoints beyond this are refused
-    timed_setpoints: int = 0  # 1: a setpoint stamped ahead of the clock waits for its stamp (COM_OF_TIMED)
+    timed_setpoints: int = 0  # 1: a setpoint stamped ahead waits for its stamp; 2: and lockstep (COM_OF_TIMED)
     attitude_mpc: AttitudeMpcConfig = field(default_factory=AttitudeMpcConfig)
 
     def __post_init__(self) -> None:
@@ -118,8 +120,8 @@ class AutopilotConfig:
             raise ValueError("AutopilotConfig.takeoff_altitude_m exceeds max_takeoff_altitude_m")
         if self.land_speed_m_s > self.max_speed_down_m_s:
             raise ValueError("AutopilotConfig.land_speed_m_s exceeds max_speed_down_m_s")
-        if self.timed_setpoints not in (0, 1):
-            raise ValueError(f"AutopilotConfig.timed_setpoints must be 0 or 1, got {self.timed_setpoints!r}")
+        if self.timed_setpoints not in (0, 1, 2):
+            raise ValueError(f"AutopilotConfig.timed_setpoints must be 0, 1 or 2, got {self.timed_setpoints!r}")
         if not 0.0 < self.max_tilt_rad < math.pi / 2:
             raise ValueError(f"AutopilotConfig.max_tilt_rad must be in (0, pi/2), got {self.max_tilt_rad!r}")
         if not isinstance(self.attitude_mpc, AttitudeMpcConfig):
@@ -172,6 +174,8 @@ class Autopilot:
         self._setpoint: RotorSetpoint | AttitudeSetpoint | None = None
         self._setpoint_t: float | None = None
         self._setpoint_stamp: float | None = None
+        self._stamp_period_s: float | None = None  # between the last two stamps taken (lockstep)
+        self._lockstep_skipped: float | None = None
         self._pending: list[tuple[float, RotorSetpoint | AttitudeSetpoint]] = []  # timed, by stamp
         self.late_setpoints = 0  # timed setpoints that arrived at or after their stamp
         # ground station
@@ -361,6 +365,11 @@ class Autopilot:
 
     def _take(self, t_s: float, sp: RotorSetpoint | AttitudeSetpoint) -> Reply:
         """Make ``sp`` the current setpoint (OFFBOARD) or remember it for the switch (HOLD)."""
+        prev = self._setpoint_stamp
+        if sp.stamp_s is not None and prev is not None and sp.stamp_s > prev + _STAMP_TOL_S:
+            self._stamp_period_s = sp.stamp_s - prev
+        elif sp.stamp_s is None:
+            self._stamp_period_s = None
         self._setpoint_stamp = sp.stamp_s
         if self._mode is FlightMode.OFFBOARD:
             if type(sp) is not type(self._setpoint):
@@ -369,6 +378,29 @@ class Autopilot:
             return Reply(CommandResult.ACCEPTED)
         self._setpoint, self._setpoint_t = sp, t_s  # HOLD: remembered so OFFBOARD can be entered
         return Reply(CommandResult.DENIED, "not in OFFBOARD: not applied (remembered for the switch)")
+
+    def lockstep_due(self) -> float | None:
+        """Lockstep (``timed_setpoints`` = 2): the simulated time of the next timed setpoint of a
+        regular stream (last stamp + the last stamp period) while none for it is waiting, in
+        OFFBOARD; the vehicle process does not step past it until that setpoint is in (for a
+        bounded wall time, then :meth:`skip_lockstep`). None: nothing to wait for. So a live
+        controller's setpoint acts at its stamp however long its solve took, as PX4 SITL's
+        lockstep keeps the simulator and the autopilot in step; real time then runs slower."""
+        if self.config.timed_setpoints != 2 or self._mode is not FlightMode.OFFBOARD or not self._armed:
+            return None
+        last, period = self._setpoint_stamp, self._stamp_period_s
+        if last is None or period is None or not 0.0 < period <= 1.0:
+            return None
+        due = last + period
+        if self._lockstep_skipped is not None and abs(self._lockstep_skipped - due) < _STAMP_TOL_S:
+            return None
+        if any(at <= due + _STAMP_TOL_S for at, _ in self._pending):
+            return None
+        return due
+
+    def skip_lockstep(self, due_s: float) -> None:
+        """The setpoint due at ``due_s`` did not come in time: stop waiting for it."""
+        self._lockstep_skipped = due_s
 
     def _apply_due(self, t_s: float) -> None:
         """Timed setpoints whose stamp has come: the latest of them becomes the setpoint (in a
@@ -541,7 +573,7 @@ class Autopilot:
         self._armed = False
         self._mode = FlightMode.HOLD
         self._failsafe = Failsafe.NONE
-        self._setpoint = self._setpoint_t = self._setpoint_stamp = None
+        self._setpoint = self._setpoint_t = self._setpoint_stamp = self._stamp_period_s = None
         self._pending = []
         self._takeoff_target_enu_m = None
         self.hold_target_enu_m = None

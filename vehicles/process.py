@@ -72,6 +72,7 @@ MAX_BURST_STEPS = 25  # steps between two looks at the socket while catching up
 WAKE_STEPS = 5  # physics runs in batches of this many steps (20 ms: the 50 Hz stream and P4 grid)
 REPORT_PERIOD_S = 1.0  # at most one STATUSTEXT per kind of bad input per this (wall)
 STATS_PERIOD_S = 5.0  # real-time factor and CPU measured over this (wall)
+LOCKSTEP_TIMEOUT_WALL_S = 0.25  # lockstep waits at most this long for one timed setpoint
 LOG_STATS_EVERY = 12  # ... and logged every this many periods (or at once when lagging)
 P4_WINDOW = 1024  # P4 solve times kept for the next P4_MS message (bounds memory when it is off)
 DEFAULT_INTERVALS_S = {
@@ -143,6 +144,8 @@ class VehicleProcess:
         self._last_report: dict[str, float] = {}
         self._stop = False
         self._load_permille = 0
+        self._lockstep_since: float | None = None  # wall time lockstep started holding, or None
+        self.lockstep_waits = 0
         self._last_p4 = None  # the autopilot's latest P4 result, to see a new one
         self._p4_solve_s: deque[float] = deque(maxlen=P4_WINDOW)  # solve times since the last P4_MS
         # Streams sit on the absolute step grid (multiples of their interval), so every vehicle of
@@ -186,6 +189,8 @@ class VehicleProcess:
             caught_up = self._catch_up()
             wake_tick = min(((self._tick // WAKE_STEPS) + 1) * WAKE_STEPS, self._next_due)
             wait_s = max(0.0, (wake_tick * DT_S - self._target_s()) / self.speedup) if caught_up else 0.0
+            if self._lockstep_since is not None:  # held: wake on the setpoint's datagram, or to give up
+                wait_s = max(0.0, LOCKSTEP_TIMEOUT_WALL_S - (time.monotonic() - self._lockstep_since))
             try:
                 readable, _, _ = select.select([self.sock], [], [], wait_s)
             except InterruptedError:  # pragma: no cover - PEP 475 retries, kept for safety
@@ -214,11 +219,34 @@ class VehicleProcess:
         return 0
 
     def _catch_up(self) -> bool:
-        """Step physics up to the target time (at most MAX_BURST_STEPS); True when there."""
+        """Step physics up to the target time (at most MAX_BURST_STEPS); True when there, or
+        when lockstep holds it at a timed setpoint's due step (see :meth:`_held_by_lockstep`)."""
         for _ in range(MAX_BURST_STEPS):
             if (self._tick + 1) * DT_S > self._target_s():
                 return True
+            if self._held_by_lockstep():
+                return True
             self._step()
+        return False
+
+    def _held_by_lockstep(self) -> bool:
+        """COM_OF_TIMED = 2: the next step is a timed setpoint's due step and it has not come:
+        wait (sim time stops; the clock's target runs on, so physics catches up after), at
+        most LOCKSTEP_TIMEOUT_WALL_S per setpoint, then step on without it."""
+        due = self.autopilot.lockstep_due()
+        if due is None or self._tick * DT_S < due - 1e-6:
+            self._lockstep_since = None
+            return False
+        now = time.monotonic()
+        if self._lockstep_since is None:
+            self._lockstep_since = now
+            self.lockstep_waits += 1
+        if now - self._lockstep_since < LOCKSTEP_TIMEOUT_WALL_S:
+            return True
+        log.warning("lockstep: no setpoint for t = %.3f s within %g s (wall): stepping on", due,
+                    LOCKSTEP_TIMEOUT_WALL_S)
+        self.autopilot.skip_lockstep(due)
+        self._lockstep_since = None
         return False
 
     def _step(self) -> None:

@@ -234,7 +234,7 @@ def test_com_of_timed_is_runtime_writable_0_or_1_only():
     table.set("COM_OF_TIMED", 1.0, running=True)  # REAL32 on the wire: 1.0 is 1
     assert table.config.timed_setpoints == 1
     before = table.config
-    for bad, why in ((2, "0 or 1"), (0.5, "integer"), (-1, "COM_OF_TIMED"), (math.nan, "finite")):
+    for bad, why in ((3, "0, 1 or 2"), (0.5, "integer"), (-1, "COM_OF_TIMED"), (math.nan, "finite")):
         with pytest.raises(ValueError, match=why):
             table.set("COM_OF_TIMED", bad, running=True)
         assert table.config is before and table.value("COM_OF_TIMED") == 1.0
@@ -303,3 +303,39 @@ def test_offboard_entered_while_the_only_setpoint_is_still_pending():
     reply = sim.handle(SetMode(FlightMode.OFFBOARD))
     cmd = sim.step()  # must not raise: either OFFBOARD was denied, or it flies something sane
     assert reply.result is CommandResult.DENIED or np.all(np.isfinite(cmd))
+
+
+# ---- lockstep (COM_OF_TIMED = 2) ----
+LOCKSTEP = AutopilotConfig(timed_setpoints=2)
+
+
+def test_lockstep_waits_for_the_next_setpoint_of_a_regular_stream():
+    sim = offboard(LOCKSTEP)
+    assert sim.ap.lockstep_due() is None  # untimed so far: nothing to expect
+    t0 = round(sim.t_s + 0.04, 3)
+    sim.handle(rotor(NEW_W, t0))
+    assert sim.ap.lockstep_due() is None  # one stamp: no period yet
+    while sim.t_s < t0 + 0.1:
+        sim.step()
+    sim.handle(rotor(OTHER_W, t0 + 0.1))  # arrives late: applied at once; the period is now 0.1 s
+    sim.step()
+    assert sim.ap.lockstep_due() == pytest.approx(t0 + 0.2)
+    sim.handle(rotor(NEW_W, t0 + 0.2))  # the expected one is waiting: nothing to hold for
+    assert sim.ap.lockstep_due() is None
+    while sim.t_s < t0 + 0.2 + 1e-9:
+        sim.step()
+    assert sim.ap.lockstep_due() == pytest.approx(t0 + 0.3)
+    sim.ap.skip_lockstep(t0 + 0.3)  # the vehicle process gave up on it
+    assert sim.ap.lockstep_due() is None
+
+
+def test_lockstep_expects_nothing_outside_offboard_or_with_timed_setpoints_only():
+    for config, mode in ((TIMED, FlightMode.OFFBOARD), (LOCKSTEP, FlightMode.HOLD)):
+        sim = offboard(config)
+        t0 = round(sim.t_s + 0.04, 3)
+        for k in range(3):
+            sim.handle(rotor(NEW_W, t0 + 0.04 * k))
+        sim.run(40)
+        if mode is FlightMode.HOLD:
+            sim.handle(SetMode(FlightMode.HOLD))
+        assert sim.ap.lockstep_due() is None
