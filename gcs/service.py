@@ -13,23 +13,40 @@ keeps the paper's synchronous scheme exact (at step k every follower uses what i
 neighbours published at k-1: the bus table is read before anyone publishes at k) and
 costs one wake-up per step instead of N.
 
-Time. Steps follow the vehicles' simulated time: step k is due at t_k = t_0 + k T, and runs
-as soon as every hosted vehicle's telemetry is stamped at or after t_k, so the loop runs as
-fast as the vehicles' ``--speedup``. The first step is solved before the OFFBOARD switch
-(the vehicle, armed in HOLD, remembers its setpoint), so u_0 acts from the switch on, as in
-the offline runner from t = 0; t_0 is the switch.
+Time. Steps follow the vehicles' simulated time on a grid t_k = t_0 + k T, and every
+setpoint acts at its t_k, as in the offline runner (:mod:`gcs.service_timing`): step k
+samples the telemetry stamped t_k - D (D a whole number of 20 ms stream periods that covers
+the measured solve + link time), predicts it to t_k, and sends u_k stamped t_k; the vehicles
+run with timed setpoints (``COM_OF_TIMED`` = 1, set at connect, back to 0 at exit) and apply
+it at the physics step of t_k. The loop runs as fast as the vehicles' ``--speedup``. At START
+(or RESUME) each vehicle gets a neutral setpoint (on the ground rotors still / no thrust, in
+the air hover), is switched to OFFBOARD, and t_0 is put on the next point of the step grid
+(multiples of 2 T = 0.6 s, on the stream and P4 sample grids; every process of a spread
+swarm uses the same) whose sample is still to come; step 0 is an ordinary step. At step k
+each follower uses its neighbours' latest messages stamped before t_k (their k-1), also
+when another process has already published step k.
 
-Latency compensation: a setpoint computed from a sample stamped t_s acts from t_s + L
-(telemetry age + solve + link, in sim time). Every step measures L (the link's TIMESYNC
-estimate of the vehicle's sim time when the setpoint is sent, plus half the round trip,
-minus the sample's stamp: ``latency.csv``, ``metrics.json`` ``latency_ms``). Before each
-solve the expected L^ is the larger of the running median and what has already elapsed
-since the sample plus the median solve time (capped at T; zero on the ground, which the
-models do not know). The sample is predicted forward by L^ with the model (the leader's
-12-state eq. (1)-(4) under the rotor speeds being applied; a follower's x_tr under its
-commanded u_tr), the leader's reference is read at t_ref + L^, and a follower's neighbour
-states are moved by L^ along their first planned input so that it compares positions at
-one time.
+Latency compensation, i.e. how the service makes up for telemetry age and its own solve
+time: the prediction from the sample at t_k - D to t_k, with the model, under the setpoint
+that acts until t_k (timed, so known exactly): the leader with its own plant (eq. (1)-(4),
+RK4 in the vehicle's 4 ms steps, ground contact), a follower's x_tr at the acceleration of
+eq. (5) at its measured attitude and commanded thrust. Everyone's state and data are then
+at t_k, so neighbours need no shifting. Measured per setpoint (``latency.csv``,
+``metrics.json``): ``transport_ms`` (sample stamp -> setpoint at the vehicle, the link's
+TIMESYNC estimate plus half the round trip), ``latency_ms`` (sample -> setpoint acting: D,
+or later when late) and ``control_step_late_ms``. A vehicle that refuses ``COM_OF_TIMED``
+applies on arrival; its sample is predicted by the median transport time instead.
+``--no-latency-compensation`` skips the prediction (the sample at t_k - D is used as is).
+
+Lockstep (default; ``--no-lockstep`` turns it off): ``COM_OF_TIMED`` = 2, so a vehicle whose
+setpoint for t_k is late does not step past t_k until it is in (at most 0.25 s of wall
+time each; :meth:`vehicles.autopilot.Autopilot.lockstep_due`), as PX4 SITL's lockstep keeps
+simulator and autopilot in step. A slow solve (a cold P1 restart takes up to ~0.1 s; at
+``--speedup 4`` that is 0.4 s of sim time) then costs real time, not fidelity: live runs
+fly what ``mavswarm simulate`` flies, and the vehicles' real-time factor shows the cost.
+
+Logging. Step k's row is written at step k + 1 with each vehicle's state measured at t_k
+(the telemetry sample stamped t_k), so live and offline logs compare at the same instants.
 
 Staleness. Ages are sim time: the follower's own vehicle clock minus the message's stamp
 (the sender's vehicle clock; the swarm's one epoch makes them comparable). A neighbour
@@ -54,6 +71,7 @@ step boundary named in its reply (:meth:`FormationService._switch_info`).
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 import queue
@@ -84,15 +102,17 @@ from gcs.runlog import RunLogWriter, make_row, read_run_log
 from gcs.service_setpoints import SetpointStream
 from gcs.service_commands import Action, ActionKind, CommandContext, Phase, decide
 from gcs.service_status import build_status, same_status
-from gcs.service_support import (FreshVerdict, advance_neighbour, freshness, neighbour_data, predict_leader_view,
-                                 predict_translational_view, view_of, viewer_telemetry)
+from gcs.service_support import (FreshVerdict, advance_neighbour, freshness, neighbour_data, predict_follower_view,
+                                 predict_leader_view, view_of, viewer_telemetry)
+from gcs.service_timing import StepTiming
+from vehicles import frames
 from vehicles.dynamics import DynamicsModel
+from vehicles.param_table import TIMED_PARAM
 from vehicles.params import PAPER_QUAD, QuadParams
 
 __all__ = ["ServiceConfig", "FormationService", "Phase"]
 
 log = logging.getLogger(__name__)
-_TELEMETRY_PERIOD_S = 0.02  # the vehicles' 50 Hz position/attitude streams (sim time)
 _WIRE = {InfoPattern.FULL: codec.InfoPattern.FULL, InfoPattern.LIMITED: codec.InfoPattern.LIMITED}
 
 
@@ -120,6 +140,7 @@ class ServiceConfig:
     stale_after_samples: float = 3.0
     hold_after_samples: float = 6.0
     compensate_latency: bool = True
+    lockstep: bool = True  # COM_OF_TIMED = 2: a vehicle waits (bounded) for a late setpoint
     speedup_hint: float = 1.0
     connect_timeout_s: float = 30.0
     fresh_timeout_s: float = 120.0  # wall: a leaderless process waits this long for fresh neighbour data
@@ -158,10 +179,8 @@ class FormationService:
         self._stop = threading.Event()
         self._actions: queue.Queue[Action] = queue.Queue()
         self.phase = Phase.IDLE
-        self.latency_s: list[float] = []  # sample stamp -> setpoint at the vehicle, sim s
-        self.offset_s: list[float] = []  # setpoint at the vehicle - t_k (the grid), sim s
-        self.step_late_s: list[float] = []  # per step: the latest setpoint's arrival past t_k (>= 0), sim s
-        self._step_offsets: list[float] = []
+        self.timing = StepTiming(self.T)  # the lead, the step grid and what the setpoints measured
+        self._timed: dict[int, bool] = {}  # vehicle -> takes timed setpoints (COM_OF_TIMED)
         self.stale_events: list[tuple[float, int, int]] = []  # (t_sim, follower, neighbour)
         self.held_followers: set[int] = set()
         self.holds = 0  # follower HOLDs on stale data, and recoveries from them
@@ -179,11 +198,14 @@ class FormationService:
         self._lat_file = None
         self._steps = 0
         self._heard: dict[int, NeighbourData] = {}
+        self._inbox: dict[int, collections.deque] = {}  # agent -> its last state messages (_on_state)
+        self._inbox_lock = threading.Lock()
         self._info_next: tuple[InfoPattern, int] | None = None  # a RUNNING SET_INFO: (info, from step)
         self._k_ref, self._t_next = 0, None  # steps flown and the next one's sim time (see _loop)
-        self._pre_step = False
+        self._first_step = False  # the step after a START/RESUME (its neighbours may still be silent)
+        self._from_rest = False  # that step starts from rest on the ground: solved before t_0 is set
+        self._due_rows: tuple | None = None  # step k's log rows, written once the sample at t_k is in
         self.exit_code = 0
-        self._solve_s: list[float] = []  # the leader's P1 wall times (for the latency estimate)
         # One process for the whole swarm writes run.csv; one agent of a spread swarm run-<sysid>.csv.
         self._suffix = "" if set(self.hosted) == set(c.formation.agents) else \
             "-" + "-".join(str(a) for a in self.hosted)
@@ -239,7 +261,22 @@ class FormationService:
             link.wait_connected(max(0.1, deadline - time.monotonic()))
             link.wait_telemetry_after(-1.0, max(0.1, deadline - time.monotonic()))
         log.info("connected to vehicles %s", sorted(self.links))
+        self._set_timed(True)
         self._warm_up()
+
+    def _set_timed(self, on: bool) -> None:
+        """COM_OF_TIMED on every link (module docstring of gcs.service_timing); a vehicle that
+        refuses it gets its setpoints on arrival. Set back to 0 at shutdown, so a ground
+        station flying it afterwards is not read as timed."""
+        for s, link in self.links.items():
+            try:
+                value = (2.0 if self.config.lockstep else 1.0) if on else 0.0
+                link.set_param(TIMED_PARAM, value, tries=None if on else 1)  # exit: no retries
+                self._timed[s] = on
+            except (LinkError, ValueError, RuntimeError) as e:  # RuntimeError: a closed link
+                self._timed[s] = False
+                if on:
+                    log.warning("vehicle %d refused %s (%s): its setpoints act on arrival", s, TIMED_PARAM, e)
 
     def _warm_up(self) -> None:
         """One solve of each hosted agent on the start state, then forgotten: the first call
@@ -248,13 +285,15 @@ class FormationService:
         c = self.config
         views = {s: view_of(l.telemetry(), c.model) for s, l in self.links.items()}
         if self.leader is not None:
+            t0 = time.perf_counter()
             self.leader.mpc.solve(leader_state(views[self.leader_id]),
                                   c.reference.stacked(0.0, self.T, c.leader.horizon))
+            self.timing.cold_solve_wall_s = time.perf_counter() - t0  # what step 0 (cold again) costs
             self.leader.mpc.reset()
 
     def _open_bus(self) -> None:
         self.bus.open()
-        self.bus.subscribe_states(None)
+        self.bus.subscribe_states(None, on_state=self._on_state)
         self.bus.watch_alive()
         for s in self.hosted:
             self._ports[s] = self.bus.declare_agent(s, Role.LEADER if s == self.leader_id else Role.FOLLOWER)
@@ -273,7 +312,7 @@ class FormationService:
             if c.log_dir is not None:
                 self._out = RunLogWriter(Path(c.log_dir) / f"run{self._suffix}.csv")
                 self._lat_file = open(Path(c.log_dir) / f"latency{self._suffix}.csv", "w", buffering=1)
-                self._lat_file.write("t_sim_s,sysid,latency_ms,offset_from_t_k_ms\n")
+                self._lat_file.write("t_sim_s,sysid,transport_ms,latency_ms,offset_from_t_k_ms\n")
             threading.Thread(target=self._telemetry_loop, name="viewer-telemetry", daemon=True).start()
             if c.autostart:
                 self._autostart()
@@ -348,7 +387,8 @@ class FormationService:
                     self._finish()
                     continue
                 try:
-                    self._step(self._t_next, self._k_ref * self.T)
+                    self._step(None if self._from_rest else self._t_next, self._k_ref * self.T)
+                    self._from_rest = False
                 except LinkError as e:  # a vehicle fell silent: land/hold the others and stop
                     log.error("stopping the run: %s", e)
                     self.exit_code = 1
@@ -363,6 +403,7 @@ class FormationService:
                 return
 
     def _finish(self) -> None:
+        self._flush_due_rows()
         land = self.config.land_at_end
         log.info("scenario done after %d steps: %s", self._k_ref, "landing" if land else "holding")
         for link in self.links.values():
@@ -385,10 +426,12 @@ class FormationService:
             elif k in (ActionKind.START, ActionKind.RESUME):
                 self._enter_offboard(arm=k is ActionKind.START)
             elif k is ActionKind.HOLD:
+                self._flush_due_rows()
                 for link in self.links.values():
                     link.set_mode(FlightMode.HOLD)
                 self._t_next = None
             elif k is ActionKind.LAND:
+                self._flush_due_rows()
                 for link in self.links.values():
                     link.land()
                 self._t_next = None
@@ -425,6 +468,7 @@ class FormationService:
             link.set_param("SIM_SPEEDUP", speedup)
             link.rate_changed(speedup)
         self.config = replace(self.config, speedup_hint=speedup)
+        self.timing.rate_changed(speedup / old if old > 0 else 1.0)
         self.setpoints.max_age_wall_s *= max(0.1, old) / max(0.1, speedup)
         log.info("speed-up %g -> %g on vehicles %s", old, speedup, sorted(self.links))
 
@@ -461,154 +505,128 @@ class FormationService:
         log.info("information pattern %s -> %s from step %d", was.value, info.value, self._k_ref)
 
     def _enter_offboard(self, arm: bool) -> None:
-        """Arm, stream the first step's setpoints, then switch to OFFBOARD (as PX4 requires).
-
-        The first step is solved BEFORE the switch, on the state there (armed in HOLD the
-        vehicle remembers the setpoint without applying it), so u_0 acts from the switch on,
-        as in the offline runner where it acts from t = 0. Solving it after the switch would
-        leave the vehicle on the previous (idle) command for a solve + link time: 40 ms of a
-        0.3 s torque pulse is a quarter less pitch, enough to change Example One's take-off.
-        """
+        """Arm, stream a neutral setpoint, switch to OFFBOARD (as PX4 requires), and put the
+        first step on the grid (gcs.service_timing): step 0 is an ordinary step, its u_0
+        stamped t_0, so it acts from t_0 as in the offline runner from t = 0. Until then each
+        vehicle holds the neutral setpoint: on the ground rotors still / zero thrust (the
+        offline vehicles' state at t = 0), in the air hover."""
         for link in self.links.values():
             if arm:
                 link.arm()
         self.held_followers.clear()
-        t_k = max(l.telemetry().t_sim_s for l in self.links.values())
-        self._pre_step = True
-        try:
-            self._step(t_k, self._k_ref * self.T)
-        finally:
-            self._pre_step = False
-        switched = self._switch_all(FlightMode.OFFBOARD)
-        first = self.leader_id if self.leader_id in switched else min(switched)
-        t_sw = switched[first]
-        self._k_ref += 1
-        self._t_next = max(t_sw, t_k) + self.T
-        log.info("OFFBOARD at t_sim = %.3f s (step %d solved at %.3f s; switches %s)", t_sw, self._k_ref - 1, t_k,
-                 {s: round(1e3 * (t - t_sw), 1) for s, t in switched.items()})
+        for s, link in self.links.items():
+            self._send_neutral(s, link)
+        for link in self.links.values():  # when each switches does not matter: all wait for t_0
+            link.set_mode(FlightMode.OFFBOARD)
+        rate = max(l.sim_rate for l in self.links.values())
+        rtt = max((l.rtt_s for l in self.links.values() if l.rtt_s is not None), default=None)
+        now = max(l.sim_time_now_estimate() or l.telemetry().t_sim_s for l in self.links.values())
+        # From rest on the ground step 0 is solved first and t_0 put after it (see _step);
+        # in the air (a RESUME) t_0 comes first and the sample is predicted to it.
+        self._from_rest = all(_at_rest(l.telemetry()) for l in self.links.values())
+        self._t_next = now if self._from_rest else \
+            self.timing.first_step_at(now, self.timing.lead_s(rate, rtt, first=True), rate)
+        self._first_step = True
+        self._resumed_at.update({s: self._t_next for s in self.links})  # the HEARTBEAT's mode lags
+        log.info("OFFBOARD at t_sim ~ %.3f s; step %d at t = %.3f s", now, self._k_ref, self._t_next)
 
-    def _switch_all(self, mode: FlightMode) -> dict[int, float]:
-        """Switch every hosted vehicle at once (one thread per link: offline they all switch
-        at t = 0, one after the other would stagger them by a round trip each) and return
-        each one's estimated sim time of the switch: the midpoint, on the vehicle's TIMESYNC
-        clock, of sending the command and receiving its ACK. The step grid starts there: the
-        latest telemetry stamp before the switch is up to a stream period plus a round trip
-        early, which shortened u_0's action before the first sample by ~10 % (less pitch at
-        t = T in Example One's take-off, a different take-off after)."""
-        out: dict[int, float] = {}
-        errors: list[Exception] = []
-
-        def one(s: int) -> None:
-            link = self.links[s]
-            try:
-                before = link.sim_time_now_estimate()
-                link.set_mode(mode)
-                after = link.sim_time_now_estimate()
-                snap = link.telemetry()
-                out[s] = 0.5 * (before + after) if before is not None and after is not None else snap.t_sim_s
-            except Exception as e:  # raised below on this thread, as a serial switch would
-                errors.append(e)
-
-        threads = [threading.Thread(target=one, args=(s,), name=f"switch-{s}") for s in self.links]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
-        if errors:
-            raise errors[0]
-        return out
+    def _send_neutral(self, s: int, link: MavlinkLink) -> None:
+        snap = link.telemetry()
+        grounded = snap.landed_state is LandedState.ON_GROUND
+        p = self.config.params
+        if s == self.leader_id:
+            w = np.zeros(4) if grounded else np.full(4, p.hover_omega_rad_s)
+            self.setpoints.rotors(link, w)
+            self._last.setdefault(s, {})["omega"] = w
+        else:
+            f = 0.0 if grounded else p.mass_kg * p.g_m_s2
+            q = frames.euler_to_quat(0.0, 0.0, float(snap.euler_rad[2]))
+            self.setpoints.attitude(link, q, f)
+            self._last.setdefault(s, {}).update(thrust_n=f, u_tr=np.zeros(3))
 
     # ------------------------------------------------------------ one control step
-    def _latency_hat(self, sysid: int | None = None, t_sample_s: float | None = None) -> float:
-        """Expected sample -> setpoint latency (sim s): the running median of the measured
-        ones, but at least what has already elapsed since this sample (the link's TIMESYNC
-        clock) plus the median solve time, so that the first steps and a late sample are
-        covered too. Capped at T: a burst of lag is not a model."""
-        if not self.config.compensate_latency or self._pre_step:  # pre-step: applied at the switch
-            return 0.0
-        snap = self.links[sysid].telemetry() if sysid is not None else None
-        if snap is not None and snap.landed_state is LandedState.ON_GROUND and snap.p_enu_m[2] < 0.01 \
-                and float(np.linalg.norm(snap.v_enu_m_s)) < 0.05:
-            return 0.0  # at rest on the ground: the models know no ground, a prediction would sink into it
-        # (not the land detector alone: at step 1 of Example One the leader is 3 cm up, pitching
-        # at ~2 rad/s, still "on ground"; P1 on its unpredicted, 10-20 ms old state commanded
-        # 104 rad/s on one rotor where offline commands 499, and the leader fell back)
-        hat = float(np.median(self.latency_s[-20:])) if self.latency_s else 0.0
-        if sysid is not None and t_sample_s is not None:
-            link = self.links[sysid]
-            now = link.sim_time_now_estimate()
-            if now is not None:
-                solve = float(np.median(self._solve_s[-20:])) if self._solve_s else 0.0
-                hat = max(hat, now - t_sample_s + solve * link.sim_rate)
-        return min(max(0.0, hat), self.T)
+    def _step(self, t_k: float | None, t_ref: float) -> None:
+        """Step k (gcs.service_timing): sample at t_k - D, predict to t_k, solve, send u_k
+        stamped t_k, publish; then log step k-1 (its sample at t_{k-1} is in by now).
 
-    def _expected_lead_s(self) -> float:
-        if self.latency_s:
-            return float(np.median(self.latency_s[-20:]))
-        # Not the pre-step's solve time: that cold solve takes tens of ms, a warm one ~1 ms;
-        # sampling 57 ms early at step 1 cut u_0's pulse short (measured, Example One).
-        rtts = [l.rtt_s * l.sim_rate for l in self.links.values() if l.rtt_s is not None]
-        return 0.5 * max(rtts) if rtts else 0.0
-
-    def _step(self, t_k: float, t_ref: float) -> None:
-        self._step_offsets = []
+        ``t_k`` None: the first step of a start from rest on the ground. Nothing moves until
+        u_0 acts, so the state at t_0 is the latest sample: it is solved first (cold solves,
+        P1's up to ~0.1 s of wall time, longer than a lead can be) and t_0 is then put on the
+        next grid point, wherever the solve ended."""
+        tm = self.timing
+        tm.begin_step()
         if self._info_next is not None and self._k_ref >= self._info_next[1]:
             self._switch_info(self._info_next[0])
-        # Sample early by the expected latency, so the setpoint acts from about t_k (as offline);
-        # the half stream period centres the sample's stamp (on the vehicle's 20 ms grid) on
-        # t_k - lead instead of always after it. Before any latency is measured (step 1) the
-        # lead is the link's half round trip.
-        lead = 0.0 if self._pre_step or not self.config.compensate_latency else \
-            min(self._expected_lead_s(), 0.5 * self.T)
-        t_wait = t_k - lead - (0.0 if self._pre_step else 0.5 * _TELEMETRY_PERIOD_S)
-        snaps = {s: link.wait_telemetry_after(t_wait - 1e-6, 5.0 + 5.0 * self.T) for s, link in self.links.items()}
+        rate = max(l.sim_rate for l in self.links.values())
+        if t_k is None:
+            snaps = {s: link.telemetry() for s, link in self.links.items()}
+            t_solve = max(sn.t_sim_s for sn in snaps.values())
+            at = {s: sn.t_sim_s for s, sn in snaps.items()}  # no prediction: at rest
+        else:
+            rtt = max((l.rtt_s for l in self.links.values() if l.rtt_s is not None), default=None)
+            lead = tm.lead_s(rate, rtt, first=self._first_step)
+            snaps = {s: link.wait_telemetry_after(t_k - lead - 1e-4, 5.0 + 5.0 * self.T)
+                     for s, link in self.links.items()}
+            t_solve = t_k
+            # When each vehicle's u_k acts: t_k (timed), or on arrival, the median transport after its sample.
+            at = {s: t_k if self._timed.get(s) else sn.t_sim_s + tm.transport_hat_s() for s, sn in snaps.items()}
+        self._write_due_rows()
         views = {s: view_of(sn, self.config.model) for s, sn in snaps.items()}
-        for j, m in self.bus.latest_states().items():  # kept here too: a vanished agent's data ages
+        for j, m in self._published_before(t_solve).items():  # kept here too: a vanished agent's data ages
             if j not in self._heard or m.t_sim_s >= self._heard[j].t_s:
                 self._heard[j] = neighbour_data(m, self.info)
         heard = dict(self._heard)
         if self._k_ref == 0:  # before anyone published: neighbours at rest (as offline)
             for s, v in views.items():
-                heard.setdefault(s, initial_neighbour_data(s, v, t_k, self.T, self.config.follower.horizon, self.info))
-        lat = self._latency_hat()
-        published: dict[int, tuple] = {}
-        lead_view = views.get(self.leader_id)
-        yaw_ref = float(self.config.reference.stacked(t_ref + lat, self.T, 1)[0, 5])
-        ls = None
+                heard.setdefault(s, initial_neighbour_data(s, v, t_solve, self.T, self.config.follower.horizon,
+                                                           self.info))
+        decided: dict[int, tuple] = {}  # sysid -> (setpoint args, NeighbourData, row, predicted view)
+        ahead = at.get(self.leader_id, t_solve) - t_solve
+        yaw_ref = float(self.config.reference.stacked(t_ref + ahead, self.T, 1)[0, 5])
         if self.leader is not None:
-            late = snaps[self.leader_id].t_sim_s - t_k  # the sample's own delay past t_k
-            rotors = snaps[self.leader_id].rotor_rad_s
-            last_w = self._last.get(self.leader_id, {}).get(
-                "omega", np.array(rotors) if rotors is not None else np.zeros(4))
-            lat = self._latency_hat(self.leader_id, snaps[self.leader_id].t_sim_s)
-            pv = predict_leader_view(lead_view, last_w, lat, self.config.params, self.config.model)
-            try:
-                ls = self.leader.step(t_k, pv, time.perf_counter, t_ref_s=t_ref + late + lat)
-                self._solve_s.append(ls.solve_s)
-                if ls.result.fallback is not None:
-                    log.warning("leader P1 fallback %s at t = %.2f s from x0 = %s", ls.result.fallback,
-                                t_ref, np.round(leader_state(pv), 4).tolist())
-            except ValueError as e:  # e.g. a non-finite plan: the keep-alive holds the last setpoint
-                log.error("leader P1 at t = %.2f s failed: %s; re-initialising P1", t_ref, e)
-                self.leader.mpc.reset()
-                ls = None
-        if self.leader is not None and ls is not None:
-            ls_pub = NeighbourData.publish(self.leader_id, translational_state(pv), ls.published.u_plan,
-                                           t_k, self.info)
-            self.setpoints.rotors(self.links[self.leader_id], ls.omega_rad_s)
-            self._note_latency(t_k, self.leader_id, snaps[self.leader_id].t_sim_s)
-            yaw_ref = float(ls.euler_ref_rad[2])
-            err = float(np.linalg.norm(lead_view.p_enu_m - ls.p_ref_enu_m))
-            self._last[self.leader_id] = {"omega": ls.omega_rad_s, "solve_s": ls.solve_s, "error_m": err,
-                                          "target": ls.p_ref_enu_m}
-            published[self.leader_id] = (ls_pub, ("leader", ls.p_ref_enu_m, ls.euler_ref_rad, err,
-                                                  angle_error_rad(lead_view.euler_rad, ls.euler_ref_rad),
-                                                  ls.solve_s, ls.result.status.name, ls.result.fallback))
-        # A follower-only process knows the leader from its t_{k-1} message: moved to t_k along
-        # its plan, or the logged formation error would carry the leader's motion over one T.
-        p_lead = lead_view.p_enu_m if lead_view is not None else \
-            (advance_neighbour(heard[self.leader_id], t_k - heard[self.leader_id].t_s).x_tr[:3]
-             if self.leader_id in heard else np.full(3, math.nan))
+            yaw_ref = self._solve_leader(t_solve, t_ref + ahead, views, snaps, at, decided, yaw_ref)
+        resume = self._solve_followers(t_solve, views, snaps, at, heard, yaw_ref, decided)
+        from_rest = t_k is None
+        if from_rest:
+            t_k = self._t_next = tm.first_step_at(
+                max(l.sim_time_now_estimate() or t_solve for l in self.links.values()), 0.0, rate)
+        sent = {}
+        for s, (args, pub, _row, _pv) in decided.items():  # send, then publish: everyone at k-1 for all
+            (self.setpoints.rotors if s == self.leader_id else self.setpoints.attitude)(
+                self.links[s], *args, self._stamp(s, t_k))
+            if not from_rest:  # (a sample of a vehicle at rest is its state at t_0: no latency to speak of)
+                self._note_latency(t_k, s, snaps[s].t_sim_s)
+        self._reengage(snaps, decided, t_k)
+        self._resume(resume, t_k)
+        for s, (_args, pub, _row, _pv) in decided.items():
+            sent[s] = self._ports[s].publish_state(_WIRE[self.info], t_k, pub.x_tr, pub.u_plan)
+        self._due_rows = (t_k, t_ref, {s: (row, pv, sent[s]) for s, (_a, _p, row, pv) in decided.items()})
+        tm.end_step()
+        self._first_step = False
+        self._steps += 1
+
+    def _solve_leader(self, t_k, t_ref, views, snaps, at, decided, yaw_ref) -> float:
+        """P1 on the leader's state predicted to ``at``; its decision into ``decided``; the yaw reference."""
+        s = self.leader_id
+        pv = predict_leader_view(views[s], self._last[s]["omega"], self._dt(snaps[s], at), self.config.params,
+                                 self.config.model)
+        try:
+            ls = self.leader.step(t_k, pv, time.perf_counter, t_ref_s=t_ref)
+        except ValueError as e:  # e.g. a non-finite plan: the keep-alive holds the last setpoint
+            log.error("leader P1 at t = %.2f s failed: %s; re-initialising P1", t_ref, e)
+            self.leader.mpc.reset()
+            return yaw_ref
+        if ls.result.fallback is not None:
+            log.warning("leader P1 fallback %s at t = %.2f s from x0 = %s", ls.result.fallback,
+                        t_ref, np.round(leader_state(pv), 4).tolist())
+        self._last[s].update(omega=ls.omega_rad_s, solve_s=ls.solve_s, target=ls.p_ref_enu_m)
+        pub = NeighbourData.publish(s, translational_state(pv), ls.published.u_plan, t_k, self.info)
+        decided[s] = ((ls.omega_rad_s,), pub, ("leader", ls.p_ref_enu_m, ls.euler_ref_rad, ls.solve_s,
+                                               ls.result.status.name, ls.result.fallback), pv)
+        return float(ls.euler_ref_rad[2])
+
+    def _solve_followers(self, t_k, views, snaps, at, heard, yaw_ref, decided) -> list[int]:
+        """P2/P3 of every follower whose neighbour data allows a step; the held ones that may resume."""
         resume: list[int] = []
         for i, agent in self.followers.items():
             verdict = self._freshness(i, agent, heard, t_k)
@@ -616,37 +634,92 @@ class FormationService:
                 resume.append(i)
             elif verdict is not FreshVerdict.STEP:
                 continue
-            v = views[i]
-            u_last = self._last.get(i, {}).get("u_tr", np.zeros(3))
-            lat = self._latency_hat(i, snaps[i].t_sim_s)
-            ahead = snaps[i].t_sim_s + lat - t_k  # where past t_k the predicted state is (~0)
+            last = self._last.setdefault(i, {})
+            pv = predict_follower_view(views[i], last.get("thrust_n", 0.0), self._dt(snaps[i], at),
+                                       self.config.params)
+            ahead = at[i] - t_k  # 0 when timed: everyone's state and data at t_k
             near = {j: advance_neighbour(heard[j], ahead) for j in agent.neighbours} if ahead > 0 else heard
-            pv_i = predict_translational_view(v, u_last, lat)
-            fs = agent.step(t_k, pv_i, near, yaw_ref, time.perf_counter, now_s=t_k)
-            self.setpoints.attitude(self.links[i], fs.q_wxyz_enu_flu, fs.thrust_n)
-            self._note_latency(t_k, i, snaps[i].t_sim_s)
-            target = p_lead + self.formation.slot(i)
-            err = float(np.linalg.norm(v.p_enu_m - target))
-            att = angle_error_rad(v.euler_rad, lead_view.euler_rad) if lead_view is not None else math.nan
-            self._last[i] = {"u_tr": fs.result.u_tr, "solve_s": fs.solve_s, "error_m": err, "target": target}
-            pub = NeighbourData.publish(i, translational_state(pv_i), fs.result.plan, t_k, self.info)
-            published[i] = (pub, ("follower", target, fs.euler_ref_rad, err, att, fs.solve_s,
-                                  fs.result.status.name, fs.result.fallback))
-        if not self._pre_step:
-            self._reengage(snaps, published, t_k)
-            self._resume(resume, t_k)
-        for s, (pub, row) in published.items():  # publish after every solve: k-1 data for all
-            nbytes = self._ports[s].publish_state(_WIRE[self.info], pub.t_s, pub.x_tr, pub.u_plan)
-            if self._out is not None:
-                sn = snaps[s]
-                w = np.array(sn.rotor_rad_s) if sn.rotor_rad_s is not None else np.full(4, math.nan)
-                self._out.write(make_row(t_ref, s, row[0], views[s], w, float(np.min(w)), float(np.max(w)),
-                                         row[1], row[2], row[3], row[4], row[5], math.nan, row[6], row[7], nbytes))
+            fs = agent.step(t_k, pv, near, yaw_ref, time.perf_counter, now_s=t_k)
+            last.update(u_tr=fs.result.u_tr, thrust_n=fs.thrust_n, q=fs.q_wxyz_enu_flu, solve_s=fs.solve_s)
+            pub = NeighbourData.publish(i, translational_state(pv), fs.result.plan, t_k, self.info)
+            decided[i] = ((fs.q_wxyz_enu_flu, fs.thrust_n), pub, ("follower", None, fs.euler_ref_rad, fs.solve_s,
+                                                                  fs.result.status.name, fs.result.fallback), pv)
+        return resume
+
+    def _on_state(self, msg) -> None:
+        """Zenoh thread: every accepted state message, the last few per agent."""
+        with self._inbox_lock:
+            self._inbox.setdefault(msg.sysid, collections.deque(maxlen=4)).append(msg)
+
+    def _published_before(self, t_k: float) -> dict:
+        """Each agent's latest message stamped before t_k: what it published at t_{k-1} (or
+        earlier), also when another process already published its step k (the paper's
+        synchronous scheme across processes; all of them step on one grid)."""
+        with self._inbox_lock:
+            out = {}
+            for j, msgs in self._inbox.items():
+                m = next((m for m in reversed(msgs) if m.t_sim_s < t_k - 1e-6), None)
+                if m is not None:
+                    out[j] = m
+            return out
+
+    def _dt(self, snap, at: Mapping[int, float]) -> float:
+        """How far a sample is predicted: to when its setpoint acts; not at all when at rest
+        on the ground (the models know no ground: a follower's prediction would sink into it)
+        or with latency compensation off."""
+        if not self.config.compensate_latency or _at_rest(snap):
+            return 0.0
+        return max(0.0, at[snap.sysid] - snap.t_sim_s)
+
+    def _stamp(self, s: int, t_k: float) -> float | None:
+        return t_k if self._timed.get(s) else None
+
+    def _flush_due_rows(self) -> None:
+        """The steps stop (hold, land, the end): wait (briefly) for the last step's t_k sample, log it."""
+        if self._due_rows is None:
+            return
+        for link in self.links.values():
+            try:
+                link.wait_telemetry_after(self._due_rows[0] - 1e-4, 0.5 + self.T)
+            except Exception as e:  # a vanished vehicle: its row gets the predicted state
+                log.debug("last row: %s", e)
+        self._write_due_rows()
+
+    def _write_due_rows(self) -> None:
+        """Log the last step's rows with each vehicle's state measured at its t_k (the sample
+        stamped t_k, as the offline runner logs; the predicted state if that datagram was
+        lost), so live and offline logs compare at the same instants."""
+        if self._due_rows is None:
+            return
+        t_k, t_ref, rows = self._due_rows
+        self._due_rows = None
+        views = {}
+        for s, (_row, pv, _n) in rows.items():
+            snap = self.links[s].telemetry_at(t_k)
+            views[s] = view_of(snap, self.config.model) if snap is not None else pv
+        lead = views.get(self.leader_id)
+        if lead is None and self.leader_id in self._heard:  # a follower-only process: the leader's t_k message
+            p_lead = advance_neighbour(self._heard[self.leader_id], t_k - self._heard[self.leader_id].t_s).x_tr[:3]
+        else:
+            p_lead = lead.p_enu_m if lead is not None else np.full(3, math.nan)
+        for s, ((role, target, euler_ref, solve_s, status, fallback), _pv, nbytes) in rows.items():
+            v = views[s]
+            if role == "leader":
+                err, att = float(np.linalg.norm(v.p_enu_m - target)), angle_error_rad(v.euler_rad, euler_ref)
+            else:
+                target = p_lead + self.formation.slot(s)
+                err = float(np.linalg.norm(v.p_enu_m - target))
+                att = angle_error_rad(v.euler_rad, lead.euler_rad) if lead is not None else math.nan
+            self._last.setdefault(s, {}).update(error_m=err, target=target)
+            if self._out is None:
+                continue
+            sn = self.links[s].telemetry()
+            w = np.array(sn.rotor_rad_s) if sn is not None and sn.rotor_rad_s is not None else np.full(4, math.nan)
+            lower = sn.p4_solve_ms if sn is not None and sn.p4_solve_ms is not None else math.nan  # P4, onboard
+            self._out.write(make_row(t_ref, s, role, v, w, float(np.min(w)), float(np.max(w)), target, euler_ref,
+                                     err, att, solve_s, lower, status, fallback, nbytes))
         if self._out is not None:
             self._out.flush_step()
-        if self._step_offsets:
-            self.step_late_s.append(max(0.0, max(self._step_offsets)))
-        self._steps += 1
 
     def _reengage(self, snaps, published, t_k: float) -> None:
         """A vehicle that its onboard failsafe put in HOLD (setpoints late, e.g. a stall of
@@ -666,10 +739,14 @@ class FormationService:
                     log.error("vehicle %d: OFFBOARD re-entry failed: %s", s, e)
 
     def _resume(self, followers: list[int], t_k: float) -> None:
-        """Held followers whose data is fresh again: this step's setpoint was just streamed
-        (the vehicle in HOLD keeps it), so OFFBOARD is accepted; the keep-alive takes over."""
+        """Held followers whose data is fresh again: this step's setpoint was just streamed,
+        timed for t_k; it goes once more untimed (the vehicle in HOLD keeps it), so OFFBOARD is
+        accepted and flies it from the switch, not the setpoint from before the hold until t_k.
+        The keep-alive takes over."""
         for i in followers:
+            last = self._last[i]
             try:
+                self.setpoints.attitude(self.links[i], last["q"], last["thrust_n"])
                 self.links[i].set_mode(FlightMode.OFFBOARD)
             except Exception as e:  # stays held; the next fresh step tries again
                 log.error("follower %d: OFFBOARD after HOLD failed: %s", i, e)
@@ -684,20 +761,17 @@ class FormationService:
             self.setpoints.keep_alive(self.links, skip=self.held_followers)
 
     def _note_latency(self, t_k: float, sysid: int, t_sample_s: float) -> None:
-        if self._pre_step:  # applied at the OFFBOARD switch, not when sent
-            return
+        """The setpoint just sent: when it reached the vehicle (the link's TIMESYNC estimate of
+        the vehicle's sim time now, plus half the round trip) against its sample and t_k."""
         link = self.links[sysid]
         now = link.sim_time_now_estimate()
         if now is None:
             return
-        rtt = link.rtt_s or 0.0  # + the one-way trip to the vehicle, in its sim seconds
-        at_vehicle = now + 0.5 * rtt * link.sim_rate
-        lat = max(0.0, at_vehicle - t_sample_s)
-        self.latency_s.append(lat)
-        self.offset_s.append(at_vehicle - t_k)
-        self._step_offsets.append(at_vehicle - t_k)
+        at_vehicle = now + 0.5 * (link.rtt_s or 0.0) * link.sim_rate
+        acting = self.timing.note(t_k, t_sample_s, at_vehicle, bool(self._timed.get(sysid)), self._first_step)
         if self._lat_file is not None:
-            self._lat_file.write(f"{t_k!r},{sysid},{1e3 * lat!r},{1e3 * (at_vehicle - t_k)!r}\n")
+            self._lat_file.write(f"{t_k!r},{sysid},{1e3 * (at_vehicle - t_sample_s)!r},{1e3 * acting!r},"
+                                 f"{1e3 * (at_vehicle - t_k)!r}\n")
 
     def _freshness(self, i: int, agent: FollowerAgent, heard: Mapping[int, NeighbourData],
                    t_now_s: float) -> FreshVerdict:
@@ -706,7 +780,7 @@ class FormationService:
         c = self.config
         f = freshness(agent.neighbours, {j: d.t_s for j, d in heard.items()}, t_now_s,
                       c.stale_after_samples * self.T, c.hold_after_samples * self.T,
-                      held=i in self.held_followers, starting=self._pre_step)
+                      held=i in self.held_followers, starting=self._first_step)
         for j in f.stale - self._stale.get(i, set()):
             log.warning("follower %d: neighbour %d stale (age %.2f s sim > %.2f s): extrapolating its plan",
                         i, j, t_now_s - heard[j].t_s if j in heard else math.inf, c.stale_after_samples * self.T)
@@ -780,6 +854,12 @@ class FormationService:
                 except Exception as e:
                     log.error("vehicle %d: %s on exit failed: %s", s, "LAND" if c.land_on_exit else "HOLD", e)
         self._stop.set()
+        try:
+            self._flush_due_rows()
+        except Exception as e:  # nothing recorded so far is lost: the log is flushed per step
+            log.error("last log row not written: %s", e)
+        if self.links:
+            self._set_timed(False)
         if self._out is not None:
             self._out.close()
             if self._steps:
@@ -793,10 +873,15 @@ class FormationService:
     def _write_metrics(self) -> None:
         c = self.config
         rlog = read_run_log(Path(c.log_dir) / f"run{self._suffix}.csv")
-        lat = np.array(self.latency_s) * 1e3
-        late = np.array(self.step_late_s) * 1e3
-        extra = {"live": True, "control_steps": self._steps, "latency_ms": summary_ms(lat),
-                 "setpoint_offset_from_t_k_ms": summary_ms(np.abs(np.array(self.offset_s)) * 1e3),
+        tm = self.timing
+        late = np.array(tm.step_late_s) * 1e3
+        extra = {"live": True, "control_steps": self._steps,
+                 # sample -> setpoint acting at the vehicle (with timed setpoints: the lead D, or later if late)
+                 "latency_ms": summary_ms(np.array(tm.applied_s) * 1e3),
+                 # sample -> setpoint at the vehicle: solve + link (what D must cover)
+                 "transport_ms": summary_ms(np.array(tm.transport_s) * 1e3),
+                 "timed_setpoints": sorted(s for s, on in self._timed.items() if on),
+                 "setpoint_offset_from_t_k_ms": summary_ms(np.array(tm.offset_s) * 1e3),
                  # per step, how long after t_k its last setpoint reached its vehicle (0 = on time)
                  "control_step_late_ms": summary_ms(late),
                  "control_steps_late_fraction": {
@@ -805,7 +890,7 @@ class FormationService:
                  "stale_events": len(self.stale_events), "offboard_reentries": self.reengaged,
                  "setpoint_keepalives": self.setpoints.resent, "held_followers": sorted(self.held_followers),
                  "follower_holds": self.holds, "follower_resumes": self.resumes,
-                 "latency_compensation": c.compensate_latency}
+                 "latency_compensation": c.compensate_latency, "lockstep": c.lockstep}
         if self.leader_id in rlog.vehicles:
             metrics = compute_metrics(
                 rlog, scenario=c.scenario_name, info=self.info.value, duration_s=c.duration_s,
@@ -815,6 +900,12 @@ class FormationService:
                        "leader": None, "followers": [follower_metrics(s, rlog.vehicles[s])
                                                      for s in sorted(rlog.vehicles)], **extra}
         write_metrics(Path(c.log_dir) / f"metrics{self._suffix}.json", metrics)
+
+
+def _at_rest(snap) -> bool:
+    """On the ground and still: what the models (which know no ground) must not predict."""
+    return snap.landed_state is LandedState.ON_GROUND and snap.p_enu_m[2] < 0.01 \
+        and float(np.linalg.norm(snap.v_enu_m_s)) < 0.05
 
 
 def follower_metrics(sysid: int, cols: Mapping[str, np.ndarray]) -> dict:

@@ -6,7 +6,9 @@ side thread calls :meth:`keep_alive` every few ms: a vehicle whose last setpoint
 than a quarter of its onboard offboard timeout (0.5 s of SIMULATED time, so 0.125 s /
 speed-up of wall time) gets it again. A slow solve on a loaded machine then only delays a
 setpoint instead of dropping the vehicle into its HOLD failsafe, as PX4 users do (offboard
-setpoints stream continuously; MAVSDK's offboard plugin resends at 20 Hz).
+setpoints stream continuously; MAVSDK's offboard plugin resends at 20 Hz). A re-send keeps
+its ``apply_at_s`` stamp: a timed vehicle applies it on arrival (its stamp has passed) and
+does not count it late.
 """
 
 from __future__ import annotations
@@ -33,18 +35,19 @@ class SetpointStream:
         self._last: dict[int, tuple[str, tuple, float]] = {}
         self.resent = 0
 
-    def rotors(self, link: MavlinkLink, omega_rad_s: np.ndarray) -> None:
+    def rotors(self, link: MavlinkLink, omega_rad_s: np.ndarray, apply_at_s: float | None = None) -> None:
         p = self.params
         w = np.clip(np.asarray(omega_rad_s, dtype=float), p.omega_min_rad_s, p.omega_max_rad_s)
         with self._lock:
-            link.send_rotor_speeds(w)
-            self._last[link.sysid] = ("rotor", (w,), time.monotonic())
+            link.send_rotor_speeds(w, apply_at_s)
+            self._last[link.sysid] = ("rotor", (w, apply_at_s), time.monotonic())
 
-    def attitude(self, link: MavlinkLink, q_wxyz_enu_flu: np.ndarray, thrust_n: float) -> None:
+    def attitude(self, link: MavlinkLink, q_wxyz_enu_flu: np.ndarray, thrust_n: float,
+                 apply_at_s: float | None = None) -> None:
         f = min(max(0.0, float(thrust_n)), self.params.thrust_max_n)
         with self._lock:
-            link.send_attitude(q_wxyz_enu_flu, f)
-            self._last[link.sysid] = ("att", (q_wxyz_enu_flu, f), time.monotonic())
+            link.send_attitude(q_wxyz_enu_flu, f, apply_at_s)
+            self._last[link.sysid] = ("att", (q_wxyz_enu_flu, f, apply_at_s), time.monotonic())
 
     def forget(self, sysid: int) -> None:
         with self._lock:

@@ -19,11 +19,13 @@ from gcs.links.codec import Failsafe, StateFull, StateLimited, Telemetry, WireMo
 from gcs.links.keys import Role
 from gcs.links.mavlink_telemetry import FlightMode, LandedState, VehicleTelemetry
 from vehicles import frames
-from vehicles.dynamics import DynamicsModel, KinematicView, paper_derivative, view
-from vehicles.integrators import rk4_step
+from vehicles.dynamics import DynamicsModel, KinematicView
+from vehicles.plant import Plant
+from vehicles.process import DT_S as PHYSICS_STEP_S
 from vehicles.params import QuadParams
+from vehicles.translational import accel_from_attitude_thrust
 
-__all__ = ["view_of", "predict_leader_view", "predict_translational_view", "neighbour_data", "advance_neighbour",
+__all__ = ["view_of", "predict_leader_view", "predict_follower_view", "predict_translational_view", "neighbour_data", "advance_neighbour",
            "viewer_telemetry", "wire_mode", "Freshness", "FreshVerdict", "freshness"]
 
 
@@ -39,20 +41,21 @@ def view_of(snap: VehicleTelemetry, model: DynamicsModel) -> KinematicView:
 
 def predict_leader_view(v: KinematicView, omega_rad_s: np.ndarray, dt_s: float, p: QuadParams,
                         model: DynamicsModel) -> KinematicView:
-    """The leader's state ``dt_s`` after ``v`` under the rotor speeds being applied (eq. (1)-(4),
-    RK4, rotor lag neglected). Only the PAPER model's 12 states are predicted in full; for the
-    rigid-body model position and velocity are extrapolated at constant velocity."""
+    """The leader's state ``dt_s`` after ``v`` under the rotor speeds being applied: the
+    vehicle's own :class:`~vehicles.plant.Plant` (eq. (1)-(4), RK4 in its 4 ms physics steps,
+    rotor clip and ground contact), so a PAPER-model vehicle is predicted as it integrates
+    itself. For the rigid-body model (rotor lag, quaternion) only position and velocity are
+    extrapolated, at constant velocity."""
     if dt_s <= 0.0:
         return v
     if model is not DynamicsModel.PAPER:
         return predict_translational_view(v, np.zeros(3), dt_s)
-    x = leader_state(v)
-    steps = max(1, int(math.ceil(dt_s / 0.02)))
-    h = dt_s / steps
+    steps = max(1, int(math.ceil(dt_s / PHYSICS_STEP_S - 1e-6)))
+    plant = Plant(p, DynamicsModel.PAPER, leader_state(v), on_ground=bool(v.p_enu_m[2] <= 0.0))
     w = np.asarray(omega_rad_s, dtype=float)
     for _ in range(steps):
-        x = rk4_step(lambda xx, uu: paper_derivative(xx, uu, p), x, w, h)
-    return view(DynamicsModel.PAPER, x)
+        plant.step(w, dt_s / steps)
+    return plant.view()
 
 
 def predict_translational_view(v: KinematicView, u_tr_m_s2: np.ndarray, dt_s: float) -> KinematicView:
@@ -62,6 +65,16 @@ def predict_translational_view(v: KinematicView, u_tr_m_s2: np.ndarray, dt_s: fl
     u = np.asarray(u_tr_m_s2, dtype=float)
     p = v.p_enu_m + v.v_enu_m_s * dt_s + 0.5 * u * dt_s * dt_s
     return KinematicView(p, v.v_enu_m_s + u * dt_s, v.euler_rad, v.q_wxyz, v.w_flu_rad_s, v.rotor_rad_s)
+
+
+def predict_follower_view(v: KinematicView, thrust_n: float, dt_s: float, p: QuadParams) -> KinematicView:
+    """x_tr ``dt_s`` later under the acceleration the follower has now: eq. (5) at its measured
+    attitude and the thrust it was commanded (P4 applies F = F_r). Not the commanded u_tr,
+    which the attitude is still turning towards (P4 needs ~0.5 s to reach 90 % of a step)."""
+    if dt_s <= 0.0:
+        return v
+    roll, pitch, yaw = (float(a) for a in v.euler_rad)
+    return predict_translational_view(v, accel_from_attitude_thrust(roll, pitch, yaw, float(thrust_n), p), dt_s)
 
 
 def neighbour_data(msg: StateFull | StateLimited, info: InfoPattern) -> NeighbourData:

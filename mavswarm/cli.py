@@ -191,7 +191,10 @@ def _add_service_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--hold-on-exit", action="store_true",
                    help="on Ctrl-C/SIGTERM hold the vehicles instead of landing them")
     p.add_argument("--no-latency-compensation", action="store_true",
-                   help="do not predict the measured state forward by the measured latency")
+                   help="do not predict the sampled state forward to the step's time")
+    p.add_argument("--no-lockstep", action="store_true",
+                   help="let the vehicles run on when a setpoint is late (default: they wait for it, "
+                        "so live runs match `mavswarm simulate` at any --speedup, at the cost of real time)")
 
 
 def _add_formation(sub: argparse._SubParsersAction) -> None:

@@ -69,6 +69,7 @@ def config_from_args(args: argparse.Namespace, scenario: Scenario, bus: BusConfi
         log_dir=Path(args.log_dir) if args.log_dir else None,
         land_at_end=args.land_at_end, land_on_exit=not getattr(args, "hold_on_exit", False),
         compensate_latency=not getattr(args, "no_latency_compensation", False),
+        lockstep=not getattr(args, "no_lockstep", False),
         speedup_hint=args.speedup, **{"scenario_resolver": scenario_resolver(args), **kw})
 
 

@@ -29,7 +29,7 @@ from vehicles.attitude_mpc import AttitudeMpcConfig
 from vehicles.autopilot import AutopilotConfig
 from vehicles.params import QuadParams
 
-__all__ = ["ParamTable", "RUNTIME_WRITABLE", "MAX_NAME_LEN", "MAX_SPEEDUP", "SPEEDUP_PARAM"]
+__all__ = ["ParamTable", "RUNTIME_WRITABLE", "MAX_NAME_LEN", "MAX_SPEEDUP", "SPEEDUP_PARAM", "TIMED_PARAM"]
 
 MAX_NAME_LEN = 16
 
@@ -56,6 +56,7 @@ _P4_NAMES = {
 RUNTIME_WRITABLE = frozenset({"COM_OF_LOSS_T", "COM_DL_LOSS_T", "MIS_TAKEOFF_ALT", "MPC_LAND_SPEED",
                               "COM_DISARM_LAND", "SIM_SPEEDUP", "COM_OF_TIMED"})
 SPEEDUP_PARAM = "SIM_SPEEDUP"
+TIMED_PARAM = "COM_OF_TIMED"  # timed setpoints (vehicles.autopilot)
 MAX_SPEEDUP = 50.0  # beyond this a 250 Hz plant cannot keep up on one core anyway
 _AXES = ("_R", "_P", "_Y")
 

@@ -372,8 +372,11 @@ class MavlinkLink:
 
     # ----- setpoints -----
 
-    def send_rotor_speeds(self, omega_rad_s: Sequence[float]) -> None:
-        """SET_ACTUATOR_CONTROL_TARGET group 0, controls[i] = Omega_i / Omega_max (rotors 1..4)."""
+    def send_rotor_speeds(self, omega_rad_s: Sequence[float], apply_at_s: float | None = None) -> None:
+        """SET_ACTUATOR_CONTROL_TARGET group 0, controls[i] = Omega_i / Omega_max (rotors 1..4).
+
+        ``apply_at_s``: the vehicle's simulated time to apply it at, sent as ``time_usec``
+        (a vehicle with COM_OF_TIMED = 1 waits for it); None sends 0, "no timestamp"."""
         w = np.asarray(omega_rad_s, dtype=float)
         lo, hi = self.params.omega_min_rad_s, self.params.omega_max_rad_s
         if w.shape != (4,):
@@ -383,10 +386,12 @@ class MavlinkLink:
         controls = [float(v) / hi for v in w] + [0.0] * 4
         self._check_open()
         self._send(self._tx.set_actuator_control_target_encode(
-            self._time_usec(), 0, self.sysid, self.config.vehicle_compid, controls))
+            _stamp(apply_at_s, 1_000_000), 0, self.sysid, self.config.vehicle_compid, controls))
 
-    def send_attitude(self, q_wxyz_enu_flu: Sequence[float], thrust_n: float) -> None:
-        """SET_ATTITUDE_TARGET: attitude (FLU->ENU, unit wxyz) as NED->FRD, thrust F / F_max."""
+    def send_attitude(self, q_wxyz_enu_flu: Sequence[float], thrust_n: float,
+                      apply_at_s: float | None = None) -> None:
+        """SET_ATTITUDE_TARGET: attitude (FLU->ENU, unit wxyz) as NED->FRD, thrust F / F_max;
+        ``apply_at_s`` as for :meth:`send_rotor_speeds` (sent as ``time_boot_ms``)."""
         q = np.asarray(q_wxyz_enu_flu, dtype=float)
         if q.shape != (4,) or not np.all(np.isfinite(q)) or abs(float(np.linalg.norm(q)) - 1.0) > 1e-3:
             raise ValueError(f"attitude must be a finite unit quaternion (w, x, y, z), got {q.tolist()}")
@@ -399,7 +404,7 @@ class MavlinkLink:
                         | mav.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
         self._check_open()
         self._send(self._tx.set_attitude_target_encode(
-            self._time_usec() // 1000 & 0xFFFFFFFF, self.sysid, self.config.vehicle_compid, ignore_rates,
+            _stamp(apply_at_s, 1000) & 0xFFFFFFFF, self.sysid, self.config.vehicle_compid, ignore_rates,
             [float(c) for c in q_ned], 0.0, 0.0, 0.0, float(thrust_n) / f_max))
 
     # ----- internals -----
@@ -408,10 +413,6 @@ class MavlinkLink:
         """Setpoints are fire-and-forget (a lost vehicle may come back), but not after close()."""
         if self._closed:
             raise LinkClosed(f"link to vehicle {self.sysid} is closed")
-
-    @staticmethod
-    def _time_usec() -> int:
-        return time.monotonic_ns() // 1000
 
     def _send(self, msg: mav.MAVLink_message) -> None:
         with self._tx_lock:
@@ -582,3 +583,12 @@ class MavlinkLink:
             self._on_change(self.sysid, connected)
         except Exception:  # a faulty callback must not kill the receive thread
             log.exception("vehicle %d: connection callback failed", self.sysid)
+
+
+def _stamp(t_s: float | None, per_s: int) -> int:
+    """A setpoint's time field: ``t_s`` in units of 1/per_s s, or 0 (none)."""
+    if t_s is None:
+        return 0
+    if not is_real(t_s) or t_s <= 0.0:
+        raise ValueError(f"apply_at_s must be a finite time > 0 s, got {t_s!r}")
+    return int(round(t_s * per_s))

@@ -218,6 +218,13 @@ def test_spread_swarm_held_follower_resumes_when_its_leader_comes_back(tmp_path)
     swarm, leader_args, follower_args = _leader_and_follower(tmp_path, 26, 2.0)
     with swarm:
         swarm.wait_ready(60)
+        # The stopped leader process sends no heartbeat either: its vehicle would land on the
+        # 3 s (1.5 s wall) GCS-loss failsafe, which the follower's hold detection plus this
+        # test's polling can exceed. Here the leader is to come back, so give it 20 s.
+        from gcs.links.mavlink_link import MavlinkLink
+        with MavlinkLink(1, swarm.config.base_port + 1) as link:
+            link.wait_connected(10)
+            link.set_param("COM_DL_LOSS_T", 20.0)
         follower = Proc(follower_args, tmp_path / "follower.log")  # first: it waits for fresh data
         leader = Proc(leader_args, tmp_path / "leader.log")
         try:
