@@ -204,6 +204,7 @@ class FormationService:
         self._k_ref, self._t_next = 0, None  # steps flown and the next one's sim time (see _loop)
         self._first_step = False  # the step after a START/RESUME (its neighbours may still be silent)
         self._from_rest = False  # that step starts from rest on the ground: solved before t_0 is set
+        self._neutral: dict[int, tuple] = {}  # per vehicle: the setpoint it holds until t_0
         self._due_rows: tuple | None = None  # step k's log rows, written once the sample at t_k is in
         self.exit_code = 0
         # One process for the whole swarm writes run.csv; one agent of a spread swarm run-<sysid>.csv.
@@ -536,13 +537,25 @@ class FormationService:
         p = self.config.params
         if s == self.leader_id:
             w = np.zeros(4) if grounded else np.full(4, p.hover_omega_rad_s)
-            self.setpoints.rotors(link, w)
+            self._neutral[s] = (w,)
             self._last.setdefault(s, {})["omega"] = w
         else:
             f = 0.0 if grounded else p.mass_kg * p.g_m_s2
             q = frames.euler_to_quat(0.0, 0.0, float(snap.euler_rad[2]))
-            self.setpoints.attitude(link, q, f)
+            self._neutral[s] = (q, f)
             self._last.setdefault(s, {}).update(thrust_n=f, u_tr=np.zeros(3))
+        self._send(s, self._neutral[s])
+
+    def _send(self, s: int, args: tuple, stamp_s: float | None = None) -> None:
+        (self.setpoints.rotors if s == self.leader_id else self.setpoints.attitude)(self.links[s], *args, stamp_s)
+
+    def _restamp_neutral(self, t_0: float) -> None:
+        """The neutral setpoint once more, stamped t_0 - T (past: it acts on arrival, and is
+        what acts until t_0 anyway): the stream's step -1, so a lockstep vehicle knows the
+        period from u_0 on and waits for a late u_1 too."""
+        for s in self.links:
+            if self._timed.get(s) and s in self._neutral:
+                self._send(s, self._neutral[s], t_0 - self.T)
 
     # ------------------------------------------------------------ one control step
     def _step(self, t_k: float | None, t_ref: float) -> None:
@@ -591,9 +604,10 @@ class FormationService:
             t_k = self._t_next = tm.first_step_at(
                 max(l.sim_time_now_estimate() or t_solve for l in self.links.values()), 0.0, rate)
         sent = {}
+        if self._first_step:
+            self._restamp_neutral(t_k)
         for s, (args, pub, _row, _pv) in decided.items():  # send, then publish: everyone at k-1 for all
-            (self.setpoints.rotors if s == self.leader_id else self.setpoints.attitude)(
-                self.links[s], *args, self._stamp(s, t_k))
+            self._send(s, args, self._stamp(s, t_k))
             if not from_rest:  # (a sample of a vehicle at rest is its state at t_0: no latency to speak of)
                 self._note_latency(t_k, s, snaps[s].t_sim_s)
         self._reengage(snaps, decided, t_k)

@@ -68,12 +68,14 @@ def predict_translational_view(v: KinematicView, u_tr_m_s2: np.ndarray, dt_s: fl
 
 
 def predict_follower_view(v: KinematicView, thrust_n: float, dt_s: float, p: QuadParams) -> KinematicView:
-    """x_tr ``dt_s`` later under the acceleration the follower has now: eq. (5) at its measured
-    attitude and the thrust it was commanded (P4 applies F = F_r). Not the commanded u_tr,
-    which the attitude is still turning towards (P4 needs ~0.5 s to reach 90 % of a step)."""
+    """x_tr ``dt_s`` later under the acceleration the follower has: eq. (5) at its attitude
+    (extrapolated by its measured rates to the middle of ``dt_s``) and the thrust it was
+    commanded (P4 applies F = F_r). Not the commanded u_tr, which the attitude is still
+    turning towards (P4 needs ~0.5 s to reach 90 % of a step)."""
     if dt_s <= 0.0:
         return v
-    roll, pitch, yaw = (float(a) for a in v.euler_rad)
+    x = leader_state(v)  # [p, euler, v, euler rates], whatever the model's rate convention
+    roll, pitch, yaw = (float(a) for a in x[3:6] + 0.5 * dt_s * x[9:12])
     return predict_translational_view(v, accel_from_attitude_thrust(roll, pitch, yaw, float(thrust_n), p), dt_s)
 
 
