@@ -10,12 +10,17 @@ For each N (vehicles, ``--ns``, default 3 6 11 16 21) this runs, as a user would
   last setpoint reached its vehicle (0 when on time; the service samples early by the
   measured latency so that this is ~0); median / p95 / max;
 - ``control_steps_late_fraction``: the fraction of steps later than 0.1 T, 0.5 T and T;
-- ``latency_ms``: sample -> setpoint at the vehicle (median / p95);
+- ``transport_ms``: sample -> setpoint at the vehicle (solve + link; median / p95), and
+  ``latency_ms``: sample -> setpoint acting (the lead D the service chose to cover it);
+- ``dttf``: the largest difference between a vehicle's time to track/formation and what
+  ``mavswarm simulate`` gives for the same scenario and duration (run in this process);
 - the leader's final tracking error and the worst follower's final formation error and
   time to formation (null = not formed within the run).
 
 "Real time" here: p95 of the step lateness below 0.1 T (30 ms), no step later than T, and
-every follower formed. Stepping stops after the first N that is not (``--keep-going`` not).
+the same vehicles formed as offline (a V of 10 followers needs ~22 s to form, offline too);
+``dttf`` says how faithfully. (Late setpoints are waited for by the vehicles, lockstep: they cost
+real time, which is what this measures, not fidelity, which ``dttf`` shows.) Stepping stops after the first N that is not (``--keep-going`` not).
 The machine may be shared: the load average is printed with every row.
 
     .venv/bin/python bench/service_capacity.py [--ns 3 6 11] [--duration 20] [--json FILE]
@@ -62,10 +67,16 @@ def run_one(n: int, duration_s: float, scenario: str, info: str, out: Path) -> d
         return row
     fol = m["followers"]
     ttf = [f["time_to_formation_s"] for f in fol]
+    off = offline_metrics(n, duration_s, scenario, info, out)
+    live_t = {1: m["leader"]["time_to_track_s"], **{f["sysid"]: f["time_to_formation_s"] for f in fol}}
+    off_t = {1: off["leader"]["time_to_track_s"], **{f["sysid"]: f["time_to_formation_s"] for f in off["followers"]}}
+    diffs = [abs(live_t[k] - off_t[k]) for k in live_t if live_t[k] is not None and off_t.get(k) is not None]
+    same_formed = {k for k, t in live_t.items() if t is not None} == {k for k, t in off_t.items() if t is not None}
     row.update({
         "control_step_late_ms": m.get("control_step_late_ms"),
         "control_steps_late_fraction": m.get("control_steps_late_fraction"),
-        "latency_ms": m.get("latency_ms"),
+        "latency_ms": m.get("latency_ms"), "transport_ms": m.get("transport_ms"),
+        "dttf_s": max(diffs) if diffs else None, "same_formed_as_offline": same_formed,
         "leader_error_final_m": m["leader"]["tracking_error_final_m"],
         "leader_time_to_track_s": m["leader"]["time_to_track_s"],
         "worst_formation_error_final_m": max(f["formation_error_final_m"] for f in fol),
@@ -76,8 +87,18 @@ def run_one(n: int, duration_s: float, scenario: str, info: str, out: Path) -> d
     late = row["control_step_late_ms"] or {}
     frac = row["control_steps_late_fraction"] or {}
     row["real_time"] = bool(rc == 0 and late.get("p95") is not None and late["p95"] < 0.1 * T_S * 1e3
-                            and not frac.get("over_1T") and row["followers_formed"] == row["followers"])
+                            and not frac.get("over_1T") and same_formed)
     return row
+
+
+def offline_metrics(n: int, duration_s: float, scenario: str, info: str, out: Path) -> dict:
+    """``mavswarm simulate`` of the demo's scenario (N - 1 followers, same duration)."""
+    from gcs.control.follower_mpc import InfoPattern
+    from sitl.offline import OfflineConfig, simulate_to_dir
+    from sitl.scenarios import builtin_scenario
+
+    sc = builtin_scenario(scenario).with_followers(n - 1)
+    return simulate_to_dir(OfflineConfig(sc, InfoPattern(info), duration_s), out / f"offline-n{n}", figures=False)
 
 
 def _fmt(v, nd=1):
@@ -100,19 +121,21 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     rows = []
     print(f"logs in {out}; T = {T_S} s; {os.cpu_count()} cpus, load {os.getloadavg()[0]:.2f}", flush=True)
-    print(" N  rc  late med/p95/max ms  >0.1T  >T   lat med/p95 ms  lead err  worst err  formed  worst ttf  load")
+    print(" N  rc  late med/p95/max ms  >0.1T  >T   transport med/p95 ms  lead err  worst err  formed  worst ttf  dttf"
+          "  load")
     for n in args.ns:
         r = run_one(n, args.duration, args.scenario, args.info, out)
         rows.append(r)
         if "error" in r:
             print(f"{n:2d}  {r['rc']}  {r['error']}", flush=True)
         else:
-            late, lat, fr = r["control_step_late_ms"] or {}, r["latency_ms"] or {}, r["control_steps_late_fraction"] or {}
+            late, lat, fr = r["control_step_late_ms"] or {}, r["transport_ms"] or {}, r["control_steps_late_fraction"] or {}
             print(f"{n:2d}  {r['rc']:2d}  {_fmt(late.get('median'))}/{_fmt(late.get('p95'))}/{_fmt(late.get('max'))}"
                   f"  {_fmt(fr.get('over_0.1T'), 3)}  {_fmt(fr.get('over_1T'), 3)}"
                   f"  {_fmt(lat.get('median'))}/{_fmt(lat.get('p95'))}"
                   f"  {r['leader_error_final_m']:.3f}  {r['worst_formation_error_final_m']:.3f}"
                   f"  {r['followers_formed']}/{r['followers']}  {_fmt(r['worst_time_to_formation_s'])}"
+                  f"  {_fmt(r['dttf_s'])}"
                   f"  {r['load_before']}->{r['load_after']}  {'real time' if r['real_time'] else 'NOT real time'}",
                   flush=True)
         if not r.get("real_time") and not args.keep_going:

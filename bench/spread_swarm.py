@@ -12,7 +12,8 @@ What a user does to spread the formation service over processes (or machines):
 
 Every agent process writes ``run-<S>.csv`` and ``metrics-<S>.json`` to its own log
 directory; this prints, per agent, the final error, the time to track/formation (DESIGN.md
-section 7: stays below 0.1 m to the end), the control steps' lateness and the latency.
+section 7: stays below 0.1 m to the end) next to what ``mavswarm simulate`` gives for the same
+scenario (the offline runner, in this process), the control steps' lateness and the latency.
 
     .venv/bin/python bench/spread_swarm.py [--followers 10] [--speedup 1] [--duration 40] [--json FILE]
 
@@ -151,6 +152,18 @@ def fly(n_followers: int, speedup: float, duration_s: float, info: str, out: Pat
             "load": round(os.getloadavg()[0], 2)}
 
 
+def offline_times(n_followers: int, duration_s: float, info: str, out: Path) -> dict[int, float | None]:
+    """sysid -> time to track/formation of the same scenario flown by ``mavswarm simulate``."""
+    from gcs.control.follower_mpc import InfoPattern
+    from sitl.offline import OfflineConfig, simulate_to_dir
+
+    sc = builtin_scenario("spiral").with_followers(n_followers)
+    m = simulate_to_dir(OfflineConfig(sc, InfoPattern(info), duration_s), out / "offline", figures=False)
+    times = {sc.leader: m["leader"]["time_to_track_s"]}
+    times.update({f["sysid"]: f["time_to_formation_s"] for f in m["followers"]})
+    return times
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--followers", type=int, default=10)
@@ -171,16 +184,20 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     print(f"logs in {out}", flush=True)
     r = fly(args.followers, args.speedup, args.duration, args.info, out)
+    off = offline_times(args.followers, args.duration, args.info, out)
+    for s, e in r["agents"].items():
+        e["offline_time_to_s"] = off.get(s)
     print(f"{1 + args.followers} agents in {2 + 1 + args.followers} processes, speedup {args.speedup}, "
           f"{args.duration} s sim, info {args.info}, wall {r['wall_s']} s, load {r['load']}")
-    print("agent  rc  time_to(s)  error_final(m)  late p95/max ms  latency med/p95 ms  stale  holds/resumes")
+    print("agent  rc  time_to(s)  offline(s)  error_final(m)  late p95/max ms  latency med/p95 ms  stale  "
+          "holds/resumes")
     for s, e in r["agents"].items():
         if "error" in e:
             print(f"{s:5d}  {e['rc']}  {e['error']}")
             continue
         late, lat = e["late_ms"] or {}, e["latency_ms"] or {}
         f = lambda v: "-" if v is None else f"{v:.1f}"  # noqa: E731
-        print(f"{s:5d}  {e['rc']}  {f(e['time_to_s']):>9}  {e['error_final_m']:.4f}  "
+        print(f"{s:5d}  {e['rc']}  {f(e['time_to_s']):>9}  {f(e['offline_time_to_s']):>9}  {e['error_final_m']:.4f}  "
               f"{f(late.get('p95'))}/{f(late.get('max'))}  {f(lat.get('median'))}/{f(lat.get('p95'))}  {e['stale_events']}  {e['holds']}/{e['resumes']}")
     print("all converged" if r["all_formed"] else "NOT all converged")
     if args.json:

@@ -146,6 +146,22 @@ def test_demo_headless_reaches_formation_and_writes_logs(tmp_path):
         assert seen.get("HEARTBEAT", 0) > 5 and seen.get("LOCAL_POSITION_NED", 0) > 100, seen
         sent = "SET_ACTUATOR_CONTROL_TARGET" if s == 1 else "SET_ATTITUDE_TARGET"
         assert seen.get(sent, 0) >= 30, seen
+    # Live flies what the offline runner flies (timed setpoints + lockstep): the same states
+    # at the same step times, hence the same formation times.
+    from sitl.offline import OfflineConfig, simulate_to_dir
+    off = simulate_to_dir(OfflineConfig(builtin_scenario("line"), duration_s=10.0), tmp_path / "offline",
+                          figures=False)
+    assert m["leader"]["time_to_track_s"] == pytest.approx(off["leader"]["time_to_track_s"], abs=1.0)
+    for f, g in zip(m["followers"], off["followers"]):
+        if g["time_to_formation_s"] is not None:
+            assert f["time_to_formation_s"] == pytest.approx(g["time_to_formation_s"], abs=1.0), (f, g)
+    olog = read_run_log(tmp_path / "offline" / "run.csv")
+    for s in (1, 2, 3):
+        live, ref = log.vehicles[s], olog.vehicles[s]
+        n = min(len(live["t_s"]), len(ref["t_s"]))
+        np.testing.assert_allclose(live["t_s"][:n], ref["t_s"][:n], atol=1e-6)
+        for c in ("x_m", "y_m", "z_m"):
+            np.testing.assert_allclose(live[c][:n], ref[c][:n], atol=0.05, err_msg=f"vehicle {s} {c}")
 
 
 def test_sigint_of_demo_leaves_no_process_and_readable_logs(tmp_path):
