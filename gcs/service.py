@@ -45,8 +45,7 @@ simulator and autopilot in step. A slow solve (a cold P1 restart takes up to ~0.
 ``--speedup 4`` that is 0.4 s of sim time) then costs real time, not fidelity: live runs
 fly what ``mavswarm simulate`` flies, and the vehicles' real-time factor shows the cost.
 
-Logging. Step k's row is written at step k + 1 with each vehicle's state measured at t_k
-(the telemetry sample stamped t_k), so live and offline logs compare at the same instants.
+Logging (run log, ``latency.csv``, ``metrics.json``): :mod:`gcs.service_record`.
 
 Staleness. Ages are sim time: the follower's own vehicle clock minus the message's stamp
 (the sender's vehicle clock; the swarm's one epoch makes them comparable). A neighbour
@@ -83,8 +82,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from gcs.agents import (FollowerAgent, LeaderAgent, angle_error_rad, initial_neighbour_data, leader_state,
-                        translational_state)
+from gcs.agents import FollowerAgent, LeaderAgent, initial_neighbour_data, leader_state, translational_state
 from gcs.control.follower_mpc import FollowerMpcConfig, InfoPattern, NeighbourData
 from gcs.control.formation import Formation
 from gcs.control.leader_nmpc import LeaderMpcConfig
@@ -97,10 +95,9 @@ from gcs.links.mavlink_link import LinkConfig, LinkError, MavlinkLink
 from gcs.links.mavlink_telemetry import FlightMode, LandedState
 from gcs.links.tlog import RecordingLink, TlogWriter
 from gcs.links.zenoh_bus import ZenohBus
-from gcs.metrics import compute_metrics, summary_ms, time_to_converge, write_metrics
-from gcs.runlog import RunLogWriter, make_row, read_run_log
 from gcs.service_setpoints import SetpointStream
 from gcs.service_commands import Action, ActionKind, CommandContext, Phase, decide
+from gcs.service_record import RunRecorder
 from gcs.service_status import build_status, same_status
 from gcs.service_support import (FreshVerdict, advance_neighbour, freshness, neighbour_data, predict_follower_view,
                                  predict_leader_view, view_of, viewer_telemetry)
@@ -194,8 +191,6 @@ class FormationService:
         self.links: dict[int, MavlinkLink] = {}
         self.bus = ZenohBus(c.bus)
         self._ports: dict = {}
-        self._out: RunLogWriter | None = None
-        self._lat_file = None
         self._steps = 0
         self._heard: dict[int, NeighbourData] = {}
         self._inbox: dict[int, collections.deque] = {}  # agent -> its last state messages (_on_state)
@@ -205,11 +200,12 @@ class FormationService:
         self._first_step = False  # the step after a START/RESUME (its neighbours may still be silent)
         self._from_rest = False  # that step starts from rest on the ground: solved before t_0 is set
         self._neutral: dict[int, tuple] = {}  # per vehicle: the setpoint it holds until t_0
-        self._due_rows: tuple | None = None  # step k's log rows, written once the sample at t_k is in
         self.exit_code = 0
         # One process for the whole swarm writes run.csv; one agent of a spread swarm run-<sysid>.csv.
         self._suffix = "" if set(self.hosted) == set(c.formation.agents) else \
             "-" + "-".join(str(a) for a in self.hosted)
+        # step k's log rows (written once the sample at t_k is in), latency.csv, metrics.json
+        self.record = RunRecorder(c.log_dir, self._suffix, self.leader_id, c.model, self._note_error)
         self.setpoints = SetpointStream(c.params, c.speedup_hint)
         self._status_sent = None  # the last ServiceStatus put (viewers), and when (wall)
         self._status_wall_s = -math.inf
@@ -310,10 +306,7 @@ class FormationService:
         try:
             self._open_bus()
             self._connect()
-            if c.log_dir is not None:
-                self._out = RunLogWriter(Path(c.log_dir) / f"run{self._suffix}.csv")
-                self._lat_file = open(Path(c.log_dir) / f"latency{self._suffix}.csv", "w", buffering=1)
-                self._lat_file.write("t_sim_s,sysid,transport_ms,latency_ms,offset_from_t_k_ms\n")
+            self.record.open()
             threading.Thread(target=self._telemetry_loop, name="viewer-telemetry", daemon=True).start()
             if c.autostart:
                 self._autostart()
@@ -614,7 +607,7 @@ class FormationService:
         self._resume(resume, t_k)
         for s, (_args, pub, _row, _pv) in decided.items():
             sent[s] = self._ports[s].publish_state(_WIRE[self.info], t_k, pub.x_tr, pub.u_plan)
-        self._due_rows = (t_k, t_ref, {s: (row, pv, sent[s]) for s, (_a, _p, row, pv) in decided.items()})
+        self.record.due(t_k, t_ref, {s: (row, pv, sent[s]) for s, (_a, _p, row, pv) in decided.items()})
         tm.end_step()
         self._first_step = False
         self._steps += 1
@@ -689,51 +682,16 @@ class FormationService:
         return t_k if self._timed.get(s) else None
 
     def _flush_due_rows(self) -> None:
-        """The steps stop (hold, land, the end): wait (briefly) for the last step's t_k sample, log it."""
-        if self._due_rows is None:
-            return
-        for link in self.links.values():
-            try:
-                link.wait_telemetry_after(self._due_rows[0] - 1e-4, 0.5 + self.T)
-            except Exception as e:  # a vanished vehicle: its row gets the predicted state
-                log.debug("last row: %s", e)
-        self._write_due_rows()
+        """The steps stop (hold, land, the end): log the last step once its t_k sample is in."""
+        self.record.flush_due(self.links, self.formation, self._heard, 0.5 + self.T)
 
     def _write_due_rows(self) -> None:
-        """Log the last step's rows with each vehicle's state measured at its t_k (the sample
-        stamped t_k, as the offline runner logs; the predicted state if that datagram was
-        lost), so live and offline logs compare at the same instants."""
-        if self._due_rows is None:
-            return
-        t_k, t_ref, rows = self._due_rows
-        self._due_rows = None
-        views = {}
-        for s, (_row, pv, _n) in rows.items():
-            snap = self.links[s].telemetry_at(t_k)
-            views[s] = view_of(snap, self.config.model) if snap is not None else pv
-        lead = views.get(self.leader_id)
-        if lead is None and self.leader_id in self._heard:  # a follower-only process: the leader's t_k message
-            p_lead = advance_neighbour(self._heard[self.leader_id], t_k - self._heard[self.leader_id].t_s).x_tr[:3]
-        else:
-            p_lead = lead.p_enu_m if lead is not None else np.full(3, math.nan)
-        for s, ((role, target, euler_ref, solve_s, status, fallback), _pv, nbytes) in rows.items():
-            v = views[s]
-            if role == "leader":
-                err, att = float(np.linalg.norm(v.p_enu_m - target)), angle_error_rad(v.euler_rad, euler_ref)
-            else:
-                target = p_lead + self.formation.slot(s)
-                err = float(np.linalg.norm(v.p_enu_m - target))
-                att = angle_error_rad(v.euler_rad, lead.euler_rad) if lead is not None else math.nan
-            self._last.setdefault(s, {}).update(error_m=err, target=target)
-            if self._out is None:
-                continue
-            sn = self.links[s].telemetry()
-            w = np.array(sn.rotor_rad_s) if sn is not None and sn.rotor_rad_s is not None else np.full(4, math.nan)
-            lower = sn.p4_solve_ms if sn is not None and sn.p4_solve_ms is not None else math.nan  # P4, onboard
-            self._out.write(make_row(t_ref, s, role, v, w, float(np.min(w)), float(np.max(w)), target, euler_ref,
-                                     err, att, solve_s, lower, status, fallback, nbytes))
-        if self._out is not None:
-            self._out.flush_step()
+        """Log the last step's rows with each vehicle's state measured at its t_k (gcs.service_record)."""
+        self.record.write_due(self.links, self.formation, self._heard)
+
+    def _note_error(self, s: int, error_m: float, target) -> None:
+        """A logged row's formation error and target, for the viewers' telemetry."""
+        self._last.setdefault(s, {}).update(error_m=error_m, target=target)
 
     def _reengage(self, snaps, published, t_k: float) -> None:
         """A vehicle that its onboard failsafe put in HOLD (setpoints late, e.g. a stall of
@@ -783,9 +741,7 @@ class FormationService:
             return
         at_vehicle = now + 0.5 * (link.rtt_s or 0.0) * link.sim_rate
         acting = self.timing.note(t_k, t_sample_s, at_vehicle, bool(self._timed.get(sysid)), self._first_step)
-        if self._lat_file is not None:
-            self._lat_file.write(f"{t_k!r},{sysid},{1e3 * (at_vehicle - t_sample_s)!r},{1e3 * acting!r},"
-                                 f"{1e3 * (at_vehicle - t_k)!r}\n")
+        self.record.latency(t_k, sysid, t_sample_s, at_vehicle, acting)
 
     def _freshness(self, i: int, agent: FollowerAgent, heard: Mapping[int, NeighbourData],
                    t_now_s: float) -> FreshVerdict:
@@ -874,57 +830,27 @@ class FormationService:
             log.error("last log row not written: %s", e)
         if self.links:
             self._set_timed(False)
-        if self._out is not None:
-            self._out.close()
-            if self._steps:
-                self._write_metrics()
-        if self._lat_file is not None:
-            self._lat_file.close()
+        recorded = self.record.recording
+        self.record.close()
+        if recorded and self._steps:
+            self._write_metrics()
         for link in self.links.values():
             link.close()
         self.bus.close()
 
     def _write_metrics(self) -> None:
         c = self.config
-        rlog = read_run_log(Path(c.log_dir) / f"run{self._suffix}.csv")
-        tm = self.timing
-        late = np.array(tm.step_late_s) * 1e3
-        extra = {"live": True, "control_steps": self._steps,
-                 # sample -> setpoint acting at the vehicle (with timed setpoints: the lead D, or later if late)
-                 "latency_ms": summary_ms(np.array(tm.applied_s) * 1e3),
-                 # sample -> setpoint at the vehicle: solve + link (what D must cover)
-                 "transport_ms": summary_ms(np.array(tm.transport_s) * 1e3),
-                 "timed_setpoints": sorted(s for s, on in self._timed.items() if on),
-                 "setpoint_offset_from_t_k_ms": summary_ms(np.array(tm.offset_s) * 1e3),
-                 # per step, how long after t_k its last setpoint reached its vehicle (0 = on time)
-                 "control_step_late_ms": summary_ms(late),
-                 "control_steps_late_fraction": {
-                     f"over_{f:g}T": float(np.mean(late > f * self.T * 1e3)) if len(late) else None
-                     for f in (0.1, 0.5, 1.0)},
-                 "stale_events": len(self.stale_events), "offboard_reentries": self.reengaged,
-                 "setpoint_keepalives": self.setpoints.resent, "held_followers": sorted(self.held_followers),
-                 "follower_holds": self.holds, "follower_resumes": self.resumes,
-                 "latency_compensation": c.compensate_latency, "lockstep": c.lockstep}
-        if self.leader_id in rlog.vehicles:
-            metrics = compute_metrics(
-                rlog, scenario=c.scenario_name, info=self.info.value, duration_s=c.duration_s,
-                omega_limits_rad_s=(c.params.omega_min_rad_s, c.params.omega_max_rad_s), extra=extra)
-        else:  # a follower-only process of a spread swarm: its followers' part of DESIGN.md 7
-            metrics = {"scenario": c.scenario_name, "info": self.info.value, "duration_s": c.duration_s,
-                       "leader": None, "followers": [follower_metrics(s, rlog.vehicles[s])
-                                                     for s in sorted(rlog.vehicles)], **extra}
-        write_metrics(Path(c.log_dir) / f"metrics{self._suffix}.json", metrics)
+        self.record.write_metrics(
+            scenario=c.scenario_name, info=self.info.value, duration_s=c.duration_s,
+            omega_limits_rad_s=(c.params.omega_min_rad_s, c.params.omega_max_rad_s), timing=self.timing,
+            control_steps=self._steps, timed=self._timed,
+            counters={"stale_events": len(self.stale_events), "offboard_reentries": self.reengaged,
+                      "setpoint_keepalives": self.setpoints.resent, "held_followers": sorted(self.held_followers),
+                      "follower_holds": self.holds, "follower_resumes": self.resumes,
+                      "latency_compensation": c.compensate_latency, "lockstep": c.lockstep})
 
 
 def _at_rest(snap) -> bool:
     """On the ground and still: what the models (which know no ground) must not predict."""
     return snap.landed_state is LandedState.ON_GROUND and snap.p_enu_m[2] < 0.01 \
         and float(np.linalg.norm(snap.v_enu_m_s)) < 0.05
-
-
-def follower_metrics(sysid: int, cols: Mapping[str, np.ndarray]) -> dict:
-    """One follower's DESIGN.md 7 entry from its run-log columns (no leader in this log)."""
-    return {"sysid": sysid, "time_to_formation_s": time_to_converge(cols["t_s"], cols["error_m"]),
-            "formation_error_final_m": float(cols["error_m"][-1]),
-            "upper_solve_ms": summary_ms(cols["solve_ms"])}
-
