@@ -1,7 +1,8 @@
 """How sensitive Example One's convergence times are to ms-level timing (offline, no service).
 
-The live service cannot sample or apply a step at exactly t_k: telemetry comes on the
-vehicle's 20 ms grid and the machine adds ms of scheduling noise. This re-runs the offline
+Why the live service has its setpoints act at exactly t_k (timed setpoints, lockstep:
+gcs/service_timing.py) instead of whenever solve and link let them arrive: applied on
+arrival, a step acts ms late with ms of jitter. This re-runs the offline
 loop of :mod:`sitl.offline` (same vehicles, agents and neighbour codec) with each step's
 sample-and-apply instant moved by a few ms and prints the leader's time_to_track and the
 followers' time_to_formation (DESIGN.md 7, 0.1 m threshold):
