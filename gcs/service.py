@@ -593,9 +593,11 @@ class FormationService:
             yaw_ref = self._solve_leader(t_solve, t_ref + ahead, views, snaps, at, decided, yaw_ref)
         resume = self._solve_followers(t_solve, views, snaps, at, heard, yaw_ref, decided)
         from_rest = t_k is None
-        if from_rest:
+        if from_rest:  # t_0 well clear of the setpoints' trip (the first lead, >= T/2): at rest, waiting is free
+            rtt = max((l.rtt_s for l in self.links.values() if l.rtt_s is not None), default=None)
             t_k = self._t_next = tm.first_step_at(
-                max(l.sim_time_now_estimate() or t_solve for l in self.links.values()), 0.0, rate)
+                max(l.sim_time_now_estimate() or t_solve for l in self.links.values()),
+                tm.lead_s(rate, rtt, first=True), rate)
         sent = {}
         if self._first_step:
             self._restamp_neutral(t_k)
