@@ -101,7 +101,7 @@ from gcs.service_record import RunRecorder
 from gcs.service_status import build_status, same_status
 from gcs.service_support import (FreshVerdict, advance_neighbour, freshness, neighbour_data, predict_follower_view,
                                  predict_leader_view, view_of, viewer_telemetry)
-from gcs.service_timing import StepTiming
+from gcs.service_timing import MAX_AHEAD_S, StepTiming
 from vehicles import frames
 from vehicles.dynamics import DynamicsModel
 from vehicles.param_table import TIMED_PARAM
@@ -595,9 +595,10 @@ class FormationService:
         from_rest = t_k is None
         if from_rest:  # t_0 well clear of the setpoints' trip (the first lead, >= T/2): at rest, waiting is free
             rtt = max((l.rtt_s for l in self.links.values() if l.rtt_s is not None), default=None)
-            t_k = self._t_next = tm.first_step_at(
-                max(l.sim_time_now_estimate() or t_solve for l in self.links.values()),
-                tm.lead_s(rate, rtt, first=True), rate)
+            t_k = self._t_next = tm.first_step_at(self._sim_now(t_solve), tm.lead_s(rate, rtt, first=True), rate)
+            # ... but not sent further ahead than a vehicle holds a timed setpoint (else it acts at once)
+            while self._sim_now(t_solve) < t_k - MAX_AHEAD_S and not self._stop.is_set():
+                self._stop.wait(0.002)
         sent = {}
         if self._first_step:
             self._restamp_neutral(t_k)
@@ -679,6 +680,10 @@ class FormationService:
         if not self.config.compensate_latency or _at_rest(snap):
             return 0.0
         return max(0.0, at[snap.sysid] - snap.t_sim_s)
+
+    def _sim_now(self, default: float) -> float:
+        """The vehicles' sim time now (the latest of the links' TIMESYNC estimates)."""
+        return max((l.sim_time_now_estimate() or default) for l in self.links.values())
 
     def _stamp(self, s: int, t_k: float) -> float | None:
         return t_k if self._timed.get(s) else None

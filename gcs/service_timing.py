@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["TELEMETRY_PERIOD_S", "SAMPLE_GRID_S", "StepTiming"]
+__all__ = ["TELEMETRY_PERIOD_S", "SAMPLE_GRID_S", "MAX_AHEAD_S", "StepTiming"]
 
 TELEMETRY_PERIOD_S = 0.02  # the vehicles' 50 Hz position/attitude streams (sim time)
 SAMPLE_GRID_S = 0.04  # the telemetry grid (20 ms) and P4's 40 ms samples

@@ -25,7 +25,8 @@ ground station's own timestamps mean nothing here, as on PX4): a setpoint whose 
 (the MAVLink message's time field, read as this vehicle's simulated time) lies ahead of the
 clock by at most ``offboard_timeout_s`` is accepted at once but applied at the first
 physics step at or after its stamp, exactly as a lock-step simulation applies u_k at t_k
-(:mod:`sitl.offline`); one stamped now, in the past, or too far ahead applies on arrival.
+(:mod:`sitl.offline`); one stamped now or in the past applies on arrival; one stamped
+further ahead is refused (the sender's clock is not the vehicle's: nothing to plan on).
 A controller that samples the state a little before t_k, predicts it to t_k and sends u_k
 stamped t_k then sees its input act at t_k, whatever its solve and link times were. Up to
 ``_MAX_PENDING`` setpoints wait, in stamp order; a newer one for the same stamp replaces it.
@@ -358,6 +359,10 @@ class Autopilot:
                 if self._mode is FlightMode.HOLD:
                     return Reply(CommandResult.DENIED, "not in OFFBOARD: not applied (remembered for the switch)")
                 return Reply(CommandResult.ACCEPTED, f"applied at t = {at:.3f} s")
+            if at > t_s + self.config.offboard_timeout_s:  # the sender's clock is not ours: nothing to plan on
+                return self._deny(t_s, f"setpoint rejected: stamped {at - t_s:.3f} s ahead (more than "
+                                       f"COM_OF_LOSS_T = {self.config.offboard_timeout_s:g} s)",
+                                  severity=Severity.ERROR, key="setpoint stamped too far ahead")
             last = self._setpoint_stamp if self._setpoint_stamp is not None else -math.inf
             if at <= t_s + _STAMP_TOL_S and at > last + _STAMP_TOL_S:
                 self.late_setpoints += 1  # a new stamp already due: it arrived late (a re-send is not)

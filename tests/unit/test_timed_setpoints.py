@@ -131,11 +131,12 @@ def test_a_stamp_in_the_past_applies_at_once_and_counts_late_once():
     assert sim.ap.late_setpoints == 2
 
 
-def test_a_stamp_too_far_ahead_applies_on_arrival():
+def test_a_stamp_too_far_ahead_is_refused_and_changes_nothing():
     sim = offboard()
     stamp = sim.t_s + TIMED.offboard_timeout_s + 0.1
-    assert sim.handle(rotor(NEW_W, stamp)).result is CommandResult.ACCEPTED
-    np.testing.assert_array_equal(sim.step(), np.full(4, NEW_W))
+    reply = sim.handle(rotor(NEW_W, stamp))
+    assert reply.result is CommandResult.DENIED and "ahead" in reply.reason
+    np.testing.assert_array_equal(sim.step(), np.full(4, OLD_W))
     assert sim.ap.late_setpoints == 0
 
 
