@@ -17,12 +17,17 @@ Time. Steps follow the vehicles' simulated time on a grid t_k = t_0 + k T, and e
 setpoint acts at its t_k, as in the offline runner (:mod:`gcs.service_timing`): step k
 samples the telemetry stamped t_k - D (D a whole number of 20 ms stream periods that covers
 the measured solve + link time), predicts it to t_k, and sends u_k stamped t_k; the vehicles
-run with timed setpoints (``COM_OF_TIMED`` = 1, set at connect, back to 0 at exit) and apply
-it at the physics step of t_k. The loop runs as fast as the vehicles' ``--speedup``. At START
-(or RESUME) each vehicle gets a neutral setpoint (on the ground rotors still / no thrust, in
-the air hover), is switched to OFFBOARD, and t_0 is put on the next point of the step grid
-(multiples of 2 T = 0.6 s, on the stream and P4 sample grids; every process of a spread
-swarm uses the same) whose sample is still to come; step 0 is an ordinary step. At step k
+run with timed setpoints (``COM_OF_TIMED`` = 2, lockstep, or 1; set at connect, back to 0 at
+exit) and apply it at the physics step of t_k. The loop runs as fast as the vehicles'
+``--speedup``. At START (or RESUME) each vehicle gets a neutral setpoint (on the ground
+rotors still / no thrust, in the air hover) and is switched to OFFBOARD; t_0 is a point of
+the step grid (multiples of 2 T = 0.6 s, on the stream and P4 sample grids; every process of
+a spread swarm uses the same). In the air t_0 is the next grid point whose sample is still
+to come, and step 0 is an ordinary step. From rest step 0 is solved first (on the latest
+sample: nothing moves until u_0 acts), t_0 is the next grid point at least the first lead
+later, and u_0 goes out once t_0 is within 0.4 s (a vehicle refuses stamps further ahead
+than COM_OF_LOSS_T). The neutral setpoint is restated stamped t_0 - T, so a lockstep
+vehicle knows the stream's period from u_0 on. At step k
 each follower uses its neighbours' latest messages stamped before t_k (their k-1), also
 when another process has already published step k.
 
