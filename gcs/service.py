@@ -504,11 +504,12 @@ class FormationService:
         log.info("information pattern %s -> %s from step %d", was.value, info.value, self._k_ref)
 
     def _enter_offboard(self, arm: bool) -> None:
-        """Arm, stream a neutral setpoint, switch to OFFBOARD (as PX4 requires), and put the
-        first step on the grid (gcs.service_timing): step 0 is an ordinary step, its u_0
-        stamped t_0, so it acts from t_0 as in the offline runner from t = 0. Until then each
-        vehicle holds the neutral setpoint: on the ground rotors still / zero thrust (the
-        offline vehicles' state at t = 0), in the air hover."""
+        """Arm, stream a neutral setpoint, switch to OFFBOARD (as PX4 requires), and time the
+        first step (gcs.service_timing): u_0 is stamped t_0, so it acts from t_0 as in the
+        offline runner from t = 0. Until then each vehicle holds the neutral setpoint: on the
+        ground rotors still / zero thrust (the offline vehicles' state at t = 0), in the air
+        hover. From rest t_0 is chosen after step 0's solve (``_step(None, ...)``); in the air
+        before it, and step 0 samples and predicts as every step does."""
         for link in self.links.values():
             if arm:
                 link.arm()
