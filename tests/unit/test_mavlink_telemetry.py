@@ -85,3 +85,21 @@ def test_sim_clock_estimator_fits_speedup_and_offset():
     assert est.rate == pytest.approx(2.0)
     with pytest.raises(ValueError):
         est.add(1.0, 0.0, 0.5)
+
+
+def test_store_gives_the_sample_at_a_past_stamp():
+    """The service logs each step with the state measured at t_k, after later samples came."""
+    store = TelemetryStore(sysid=2)
+    store.update(mav.MAVLink_heartbeat_message(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4,
+                                               mav.MAV_MODE_FLAG_SAFETY_ARMED | 1, 6 << 16, 4, 3), 1.0)
+    q_ned = frames.quat_enu_flu_to_ned_frd(frames.euler_to_quat(0.0, 0.0, 0.0))
+    for k in range(10):  # 50 Hz: stamps 1000, 1020, ... ms, north = k m
+        t_ms = 1000 + 20 * k
+        store.update(mav.MAVLink_local_position_ned_message(t_ms, float(k), 0.0, -1.0, 0.0, 0.0, 0.0), 1.0)
+        store.update(mav.MAVLink_attitude_quaternion_message(t_ms, *q_ned, 0.0, 0.0, 0.0), 1.0)
+    assert store.snapshot().t_sim_s == pytest.approx(1.18)
+    past = store.snapshot(at_s=1.06)
+    assert past.t_sim_s == pytest.approx(1.06)
+    np.testing.assert_allclose(past.p_enu_m, [0.0, 3.0, 1.0])  # ENU: east 0, north 3, up 1
+    assert store.snapshot(at_s=1.07) is None  # no sample stamped then
+    assert store.snapshot(at_s=0.5) is None  # older than the history
