@@ -61,12 +61,16 @@ MAVLink and stops sending setpoints. It recovers by itself: once every neighbour
 than the stale age again, it solves, streams that setpoint (the vehicle in HOLD keeps it)
 and then switches back to OFFBOARD, as PX4 requires (:func:`gcs.service_support.freshness`).
 
-A process without the leader (a spread swarm) does not arm until every neighbour of its
-followers (and the leader) has been heard FRESH relative to its own vehicle's clock
-(``fresh_timeout_s`` wall, then exit code 1 with the ages): a late starter may find old
-messages in the bus table, and judging those would hold it at its first step. Its step
-solved before the OFFBOARD switch never holds. It finishes like the leader's process: after
-the scenario's steps, or as soon as the leader's liveliness token goes away.
+A spread swarm starts together, from t = 0 as offline. The leader's process waits up to
+``followers_wait_s`` (``--followers-wait``, wall) for every follower's liveliness token,
+then a second, then starts. A process without the leader arms, enters OFFBOARD at rest,
+publishes its agents' states at rest (repeated every 0.1 s: Zenoh keeps nothing for late
+subscribers; they are offline's data before the first step), and waits (``fresh_timeout_s``
+wall, then exit code 1) for a leader message stamped ahead of its vehicle's clock: that
+step's t_k is its t_0. So at the start every process flies the leader's t_0; a late starter
+joins the running formation at the leader's next step. The first step never holds. A
+leaderless process finishes like the leader's: after the scenario's steps, or as soon as
+the leader's liveliness token goes away.
 
 Commands from viewers are decided by :func:`gcs.service_commands.decide` on the Zenoh thread
 and carried out here, on the control thread. SET_INFO_PATTERN while RUNNING takes effect at the
@@ -115,6 +119,8 @@ from vehicles.params import PAPER_QUAD, QuadParams
 __all__ = ["ServiceConfig", "FormationService", "Phase"]
 
 log = logging.getLogger(__name__)
+_FOLLOWERS_READY_WALL_S = 1.0  # after their tokens: time for spread followers to reach their vehicles
+_AT_REST_EVERY_WALL_S = 0.1  # a waiting follower process repeats its at-rest state this often
 _WIRE = {InfoPattern.FULL: codec.InfoPattern.FULL, InfoPattern.LIMITED: codec.InfoPattern.LIMITED}
 
 
@@ -145,7 +151,8 @@ class ServiceConfig:
     lockstep: bool = True  # COM_OF_TIMED = 2: a vehicle waits (bounded) for a late setpoint
     speedup_hint: float = 1.0
     connect_timeout_s: float = 30.0
-    fresh_timeout_s: float = 120.0  # wall: a leaderless process waits this long for fresh neighbour data
+    fresh_timeout_s: float = 120.0  # wall: a leaderless process waits this long for the leader's data
+    followers_wait_s: float = 10.0  # wall: the leader's process of a spread swarm waits this long for them
     # SET_SCENARIO's lookup, injected (gcs may not import sitl): see gcs.service_commands.ScenarioResolver
     scenario_resolver: Callable[[str], Any] | None = None
 
@@ -164,6 +171,8 @@ class ServiceConfig:
             raise ValueError("need 0 < stale_after_samples < hold_after_samples")
         if not (math.isfinite(self.fresh_timeout_s) and self.fresh_timeout_s > 0):
             raise ValueError(f"fresh_timeout_s must be > 0, got {self.fresh_timeout_s}")
+        if not (math.isfinite(self.followers_wait_s) and self.followers_wait_s >= 0):
+            raise ValueError(f"followers_wait_s must be >= 0, got {self.followers_wait_s}")
         object.__setattr__(self, "follower", replace(self.follower, info=self.info))
 
 
@@ -205,6 +214,7 @@ class FormationService:
         self._first_step = False  # the step after a START/RESUME (its neighbours may still be silent)
         self._from_rest = False  # that step starts from rest on the ground: solved before t_0 is set
         self._neutral: dict[int, tuple] = {}  # per vehicle: the setpoint it holds until t_0
+        self._t0_given: float | None = None  # a follower process's t_0: the leader's (_wait_leader_step)
         self.exit_code = 0
         # One process for the whole swarm writes run.csv; one agent of a spread swarm run-<sysid>.csv.
         self._suffix = "" if set(self.hosted) == set(c.formation.agents) else \
@@ -321,46 +331,66 @@ class FormationService:
             self._shutdown()
 
     def _autostart(self) -> None:
-        if self.leader is None and not self._wait_fresh_neighbours():
-            return
+        if self.leader is not None:
+            self._wait_remote_followers()
         with self._lock:
             self.phase = Phase.RUNNING
         self._actions.put(Action(ActionKind.START))
 
-    def _needed_remote(self) -> set[int]:
-        """Agents this process needs data from and does not host: its followers' neighbours
-        and the leader (whose position the logged formation error is measured from)."""
-        need = {j for a in self.followers.values() for j in a.neighbours} | {self.leader_id}
-        return need - set(self.hosted)
-
-    def _wait_fresh_neighbours(self) -> bool:
-        """A leaderless process: wait (``fresh_timeout_s`` wall) until every needed remote
-        agent has a message on the bus stamped within the stale age of this process's own
-        vehicle clock; False (exit code 1, reason logged) if not."""
-        need, c = self._needed_remote(), self.config
-        fresh_s = c.stale_after_samples * self.T
-        log.info("waiting for fresh data from agents %s on the bus (up to %.0f s)", sorted(need), c.fresh_timeout_s)
-        deadline = time.monotonic() + c.fresh_timeout_s
-        ages: dict[int, float] = {}
+    def _wait_remote_followers(self) -> None:
+        """The leader's process of a spread swarm: before starting, wait (``followers_wait_s``
+        wall) for the liveliness token of every follower hosted elsewhere, then a second for
+        them to reach their vehicles. They then start at the leader's t_0 (see
+        :meth:`_wait_leader_step`): the whole swarm from t = 0, as offline. One that is not
+        there in time joins the running formation later."""
+        remote = set(self.formation.followers) - set(self.hosted)
+        c = self.config
+        if not remote or c.followers_wait_s <= 0:
+            return
+        log.info("waiting for followers %s to be alive on the bus (up to %.0f s)", sorted(remote), c.followers_wait_s)
+        deadline = time.monotonic() + c.followers_wait_s
         while not self._stop.is_set():
-            t_now = max(l.telemetry().t_sim_s for l in self.links.values())
-            states = self.bus.latest_states()
-            ages = {j: t_now - states[j].t_sim_s if j in states else math.inf for j in need}
-            if all(a <= fresh_s for a in ages.values()):
-                log.info("fresh data from %s (ages %s s sim): starting", sorted(need),
-                         {j: round(a, 3) for j, a in ages.items()})
-                return True
+            missing = {s for s in remote if (Role.FOLLOWER, s) not in self.bus.alive()}
+            if not missing:
+                self._stop.wait(_FOLLOWERS_READY_WALL_S)
+                return
             if time.monotonic() > deadline:
-                log.error("no fresh data from agent(s) %s within %.0f s (ages in sim s, inf = never heard: %s; "
-                          "fresh = under %.2f s): not starting", sorted(j for j, a in ages.items() if a > fresh_s),
-                          c.fresh_timeout_s, {j: round(a, 3) for j, a in ages.items()}, fresh_s)
-                print(f"mavswarm: error: no fresh neighbour data within {c.fresh_timeout_s:.0f} s "
-                      f"(ages {ages})", flush=True)
+                log.warning("followers %s not alive after %.0f s: starting without them (they join later)",
+                            sorted(missing), c.followers_wait_s)
+                return
+            self._stop.wait(0.05)
+
+    def _wait_leader_step(self) -> float | None:
+        """A leaderless process, armed in OFFBOARD at rest: wait (``fresh_timeout_s`` wall) for
+        a leader message stamped ahead of this process's vehicle clock, i.e. a step the leader
+        has solved but that has not acted yet, and return its t_k: this process's t_0. At a
+        swarm's start that is the leader's t_0; a late starter joins the running formation at
+        the leader's next step. None (exit code 1, reason logged) if none comes."""
+        c = self.config
+        log.info("waiting for the leader's next step on the bus (up to %.0f s)", c.fresh_timeout_s)
+        deadline = time.monotonic() + c.fresh_timeout_s
+        said = -math.inf
+        while not self._stop.is_set():
+            if time.monotonic() - said > _AT_REST_EVERY_WALL_S:  # Zenoh keeps nothing for late subscribers
+                said = time.monotonic()
+                self._publish_at_rest()
+            t_now = self._sim_now(max(l.telemetry().t_sim_s for l in self.links.values()))
+            with self._inbox_lock:
+                ahead = [m.t_sim_s for m in self._inbox.get(self.leader_id, ()) if m.t_sim_s > t_now + 1e-3]
+            if ahead:
+                log.info("the leader's step at t = %.3f s (%.3f s ahead): starting there", min(ahead),
+                         min(ahead) - t_now)
+                return min(ahead)
+            if time.monotonic() > deadline:
+                log.error("no step of the leader (agent %d) heard within %.0f s: not starting", self.leader_id,
+                          c.fresh_timeout_s)
+                print(f"mavswarm: error: no data from the leader (agent {self.leader_id}) within "
+                      f"{c.fresh_timeout_s:.0f} s", flush=True)
                 self.exit_code = 1
                 self._stop.set()
-                return False
-            self._stop.wait(0.05)
-        return False
+                return None
+            self._stop.wait(0.002)
+        return None
 
     def _leader_gone(self) -> bool:
         """A leaderless process: the leader's liveliness token was seen and is gone now."""
@@ -524,11 +554,31 @@ class FormationService:
         # From rest on the ground step 0 is solved first and t_0 put after it (see _step);
         # in the air (a RESUME) t_0 comes first and the sample is predicted to it.
         self._from_rest = all(_at_rest(l.telemetry()) for l in self.links.values())
+        if self._from_rest and self._k_ref == 0 and self._suffix:  # (a waiting follower process repeats it)
+            self._publish_at_rest()
+        self._t0_given = None
+        if self.leader is None and self._k_ref == 0:  # a spread swarm's follower process: the leader's t_0
+            self._t0_given = self._wait_leader_step()
+            if self._t0_given is None:
+                return
         self._t_next = now if self._from_rest else \
             self.timing.first_step_at(now, self.timing.lead_s(rate, rtt, first=True), rate)
+        if self._t0_given is not None and not self._from_rest:
+            self._t_next = self._t0_given
         self._first_step = True
         self._resumed_at.update({s: self._t_next for s in self.links})  # the HEARTBEAT's mode lags
         log.info("OFFBOARD at t_sim ~ %.3f s; step %d at t = %.3f s", now, self._k_ref, self._t_next)
+
+    def _publish_at_rest(self) -> None:
+        """A spread swarm's process, about to start from rest: its agents' states at rest with
+        no plan (offline's data before the first step), so that at step 0 a follower elsewhere
+        has data from every neighbour, as offline; step 0's own messages are stamped t_0 and
+        count from step 1."""
+        for s, link in self.links.items():
+            sn = link.telemetry()
+            d = initial_neighbour_data(s, view_of(sn, self.config.model), sn.t_sim_s + self.T, self.T,
+                                       self.config.follower.horizon, self.info)
+            self._ports[s].publish_state(_WIRE[self.info], d.t_s, d.x_tr, d.u_plan)
 
     def _send_neutral(self, s: int, link: MavlinkLink) -> None:
         snap = link.telemetry()
@@ -599,7 +649,9 @@ class FormationService:
             yaw_ref = self._solve_leader(t_solve, t_ref + ahead, views, snaps, at, decided, yaw_ref)
         resume = self._solve_followers(t_solve, views, snaps, at, heard, yaw_ref, decided)
         from_rest = t_k is None
-        if from_rest:  # t_0 well clear of the setpoints' trip (the first lead, >= T/2): at rest, waiting is free
+        if from_rest and self._t0_given is not None:  # the leader's t_0 (a spread swarm's follower process)
+            t_k = self._t_next = self._t0_given
+        elif from_rest:  # t_0 well clear of the setpoints' trip (the first lead, >= T/2): at rest, waiting is free
             rtt = max((l.rtt_s for l in self.links.values() if l.rtt_s is not None), default=None)
             t_k = self._t_next = tm.first_step_at(self._sim_now(t_solve), tm.lead_s(rate, rtt, first=True), rate)
             # ... but not sent further ahead than a vehicle holds a timed setpoint (else it acts at once)

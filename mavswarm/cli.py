@@ -207,6 +207,9 @@ def _add_formation(sub: argparse._SubParsersAction) -> None:
                    help="run only this agent (the leader's process also serves viewer commands)")
     p.add_argument("--wait-start", action="store_true",
                    help="do not start at once: wait for ARM/START commands from a viewer")
+    p.add_argument("--followers-wait", type=float, default=10.0, metavar="S",
+                   help="with --agent 1: wait up to S wall seconds for every follower's process before "
+                        "starting, so the spread swarm starts together (default 10; 0: start at once)")
     _add_common(p)
     p.set_defaults(_run="mavswarm.formation:run")
 

@@ -196,7 +196,7 @@ def _leader_and_follower(tmp_path, duration_s: float, speedup: float):
     common = ["--scenario=line", f"--duration={duration_s}", f"--speedup={speedup}", f"--base-port={base}",
               "--log-level=INFO"]
     swarm = Swarm(SwarmConfig(starts=starts, base_port=base, speedup=speedup, log_dir=tmp_path / "vehicles"))
-    leader_args = ["formation", "--agent=1", f"--zenoh-listen=tcp/127.0.0.1:{z_leader}",
+    leader_args = ["formation", "--agent=1", "--followers-wait=0", f"--zenoh-listen=tcp/127.0.0.1:{z_leader}",
                    f"--log-dir={tmp_path / 'l'}", *common]
     follower_args = ["formation", "--agent=2", f"--zenoh-listen=tcp/127.0.0.1:{z_follower}",
                      f"--zenoh-connect=tcp/127.0.0.1:{z_leader}", f"--log-dir={tmp_path / 'f'}", *common]
@@ -406,11 +406,17 @@ def test_spread_swarm_one_process_per_agent_reaches_formation(tmp_path):
     assert all(c == 0 for c in codes.values()), {s: (c, agents[s].text()) for s, c in codes.items()}
     lead = json.loads((tmp_path / "1" / "metrics-1.json").read_text())
     assert lead["leader"]["tracking_error_final_m"] < 0.3, lead["leader"]
+    # The processes start together, at the leader's t_0: the offline runner's formation times.
+    from sitl.offline import OfflineConfig, simulate_to_dir
+    off = simulate_to_dir(OfflineConfig(sc, duration_s=15.0), tmp_path / "offline", figures=False)
+    off_t = {f["sysid"]: f["time_to_formation_s"] for f in off["followers"]}
     for s in sc.formation.followers:
         m = json.loads((tmp_path / str(s) / f"metrics-{s}.json").read_text())
         assert m["leader"] is None and [f["sysid"] for f in m["followers"]] == [s]
         assert m["followers"][0]["formation_error_final_m"] < 0.5, (s, m["followers"][0])
         assert m["control_steps"] >= 30 and m["held_followers"] == [], m
+        if off_t[s] is not None:
+            assert m["followers"][0]["time_to_formation_s"] == pytest.approx(off_t[s], abs=1.0), (s, off_t)
 
 
 def _service_with_viewer_bus(tmp_path, extra: list[str]):
