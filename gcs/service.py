@@ -61,16 +61,10 @@ MAVLink and stops sending setpoints. It recovers by itself: once every neighbour
 than the stale age again, it solves, streams that setpoint (the vehicle in HOLD keeps it)
 and then switches back to OFFBOARD, as PX4 requires (:func:`gcs.service_support.freshness`).
 
-A spread swarm starts together, from t = 0 as offline. The leader's process waits up to
-``followers_wait_s`` (``--followers-wait``, wall) for every follower's liveliness token,
-then a second, then starts. A process without the leader arms, enters OFFBOARD at rest,
-publishes its agents' states at rest (repeated every 0.1 s: Zenoh keeps nothing for late
-subscribers; they are offline's data before the first step), and waits (``fresh_timeout_s``
-wall, then exit code 1) for a leader message stamped ahead of its vehicle's clock: that
-step's t_k is its t_0. So at the start every process flies the leader's t_0; a late starter
-joins the running formation at the leader's next step. The first step never holds. A
-leaderless process finishes like the leader's: after the scenario's steps, or as soon as
-the leader's liveliness token goes away.
+A spread swarm starts together, from t = 0 as offline (:mod:`gcs.service_spread`): the
+leader's process waits for every follower's process, each follower process takes the
+leader's t_0. The first step never holds. A leaderless process finishes like the leader's:
+after the scenario's steps, or as soon as the leader's liveliness token goes away.
 
 Commands from viewers are decided by :func:`gcs.service_commands.decide` on the Zenoh thread
 and carried out here, on the control thread. SET_INFO_PATTERN while RUNNING takes effect at the
@@ -110,6 +104,7 @@ from gcs.service_record import RunRecorder
 from gcs.service_status import build_status, same_status
 from gcs.service_support import (FreshVerdict, advance_neighbour, freshness, neighbour_data, predict_follower_view,
                                  predict_leader_view, view_of, viewer_telemetry)
+from gcs.service_spread import at_rest_states, wait_for_followers, wait_leader_step
 from gcs.service_timing import MAX_AHEAD_S, StepTiming
 from vehicles import frames
 from vehicles.dynamics import DynamicsModel
@@ -119,8 +114,6 @@ from vehicles.params import PAPER_QUAD, QuadParams
 __all__ = ["ServiceConfig", "FormationService", "Phase"]
 
 log = logging.getLogger(__name__)
-_FOLLOWERS_READY_WALL_S = 1.0  # after their tokens: time for spread followers to reach their vehicles
-_AT_REST_EVERY_WALL_S = 0.1  # a waiting follower process repeats its at-rest state this often
 _WIRE = {InfoPattern.FULL: codec.InfoPattern.FULL, InfoPattern.LIMITED: codec.InfoPattern.LIMITED}
 
 
@@ -331,66 +324,31 @@ class FormationService:
             self._shutdown()
 
     def _autostart(self) -> None:
-        if self.leader is not None:
-            self._wait_remote_followers()
+        if self.leader is not None:  # a spread swarm starts together (gcs.service_spread)
+            wait_for_followers(set(self.formation.followers) - set(self.hosted), self.bus.alive,
+                               self.config.followers_wait_s, self._stop)
         with self._lock:
             self.phase = Phase.RUNNING
         self._actions.put(Action(ActionKind.START))
 
-    def _wait_remote_followers(self) -> None:
-        """The leader's process of a spread swarm: before starting, wait (``followers_wait_s``
-        wall) for the liveliness token of every follower hosted elsewhere, then a second for
-        them to reach their vehicles. They then start at the leader's t_0 (see
-        :meth:`_wait_leader_step`): the whole swarm from t = 0, as offline. One that is not
-        there in time joins the running formation later."""
-        remote = set(self.formation.followers) - set(self.hosted)
-        c = self.config
-        if not remote or c.followers_wait_s <= 0:
-            return
-        log.info("waiting for followers %s to be alive on the bus (up to %.0f s)", sorted(remote), c.followers_wait_s)
-        deadline = time.monotonic() + c.followers_wait_s
-        while not self._stop.is_set():
-            missing = {s for s in remote if (Role.FOLLOWER, s) not in self.bus.alive()}
-            if not missing:
-                self._stop.wait(_FOLLOWERS_READY_WALL_S)
-                return
-            if time.monotonic() > deadline:
-                log.warning("followers %s not alive after %.0f s: starting without them (they join later)",
-                            sorted(missing), c.followers_wait_s)
-                return
-            self._stop.wait(0.05)
-
     def _wait_leader_step(self) -> float | None:
-        """A leaderless process, armed in OFFBOARD at rest: wait (``fresh_timeout_s`` wall) for
-        a leader message stamped ahead of this process's vehicle clock, i.e. a step the leader
-        has solved but that has not acted yet, and return its t_k: this process's t_0. At a
-        swarm's start that is the leader's t_0; a late starter joins the running formation at
-        the leader's next step. None (exit code 1, reason logged) if none comes."""
+        """A leaderless process, armed in OFFBOARD at rest: its t_0, the leader's next step
+        (gcs.service_spread); None (exit code 1) if none comes within ``fresh_timeout_s``."""
         c = self.config
-        log.info("waiting for the leader's next step on the bus (up to %.0f s)", c.fresh_timeout_s)
-        deadline = time.monotonic() + c.fresh_timeout_s
-        said = -math.inf
-        while not self._stop.is_set():
-            if time.monotonic() - said > _AT_REST_EVERY_WALL_S:  # Zenoh keeps nothing for late subscribers
-                said = time.monotonic()
-                self._publish_at_rest()
-            t_now = self._sim_now(max(l.telemetry().t_sim_s for l in self.links.values()))
+
+        def stamps():
             with self._inbox_lock:
-                ahead = [m.t_sim_s for m in self._inbox.get(self.leader_id, ()) if m.t_sim_s > t_now + 1e-3]
-            if ahead:
-                log.info("the leader's step at t = %.3f s (%.3f s ahead): starting there", min(ahead),
-                         min(ahead) - t_now)
-                return min(ahead)
-            if time.monotonic() > deadline:
-                log.error("no step of the leader (agent %d) heard within %.0f s: not starting", self.leader_id,
-                          c.fresh_timeout_s)
-                print(f"mavswarm: error: no data from the leader (agent {self.leader_id}) within "
-                      f"{c.fresh_timeout_s:.0f} s", flush=True)
-                self.exit_code = 1
-                self._stop.set()
-                return None
-            self._stop.wait(0.002)
-        return None
+                return [m.t_sim_s for m in self._inbox.get(self.leader_id, ())]
+
+        t0 = wait_leader_step(self.leader_id, stamps,
+                              lambda: self._sim_now(max(l.telemetry().t_sim_s for l in self.links.values())),
+                              self._publish_at_rest, c.fresh_timeout_s, self._stop)
+        if t0 is None and not self._stop.is_set():
+            print(f"mavswarm: error: no data from the leader (agent {self.leader_id}) within "
+                  f"{c.fresh_timeout_s:.0f} s", flush=True)
+            self.exit_code = 1
+            self._stop.set()
+        return t0
 
     def _leader_gone(self) -> bool:
         """A leaderless process: the leader's liveliness token was seen and is gone now."""
@@ -570,14 +528,9 @@ class FormationService:
         log.info("OFFBOARD at t_sim ~ %.3f s; step %d at t = %.3f s", now, self._k_ref, self._t_next)
 
     def _publish_at_rest(self) -> None:
-        """A spread swarm's process, about to start from rest: its agents' states at rest with
-        no plan (offline's data before the first step), so that at step 0 a follower elsewhere
-        has data from every neighbour, as offline; step 0's own messages are stamped t_0 and
-        count from step 1."""
-        for s, link in self.links.items():
-            sn = link.telemetry()
-            d = initial_neighbour_data(s, view_of(sn, self.config.model), sn.t_sim_s + self.T, self.T,
-                                       self.config.follower.horizon, self.info)
+        """A spread swarm's process about to start from rest: its agents' states at rest."""
+        snaps = {s: link.telemetry() for s, link in self.links.items()}
+        for s, d in at_rest_states(snaps, self.config.model, self.T, self.config.follower.horizon, self.info).items():
             self._ports[s].publish_state(_WIRE[self.info], d.t_s, d.x_tr, d.u_plan)
 
     def _send_neutral(self, s: int, link: MavlinkLink) -> None:
