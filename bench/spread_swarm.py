@@ -28,7 +28,6 @@ import json
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -36,6 +35,7 @@ import time
 from pathlib import Path
 
 from sitl.launcher import free_base_port
+from sitl.ports import free_tcp_port
 from sitl.scenarios import Scenario, builtin_scenario
 
 REPO = Path(__file__).resolve().parents[1]
@@ -61,11 +61,6 @@ def scenario_toml(sc: Scenario) -> str:
                   f"offset = {val(e.offset_enu_m)}"]
     return "\n".join(lines) + "\n"
 
-
-def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Child:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -11,7 +10,7 @@ import numpy as np
 
 from gcs.runlog import RunLog
 
-__all__ = ["CONVERGED_BELOW_M", "time_to_converge", "summary_ms", "compute_metrics", "write_metrics"]
+__all__ = ["CONVERGED_BELOW_M", "time_to_converge", "summary_ms", "compute_metrics", "follower_entry", "write_metrics"]
 
 CONVERGED_BELOW_M = 0.1  # DESIGN.md 7: "stays below 0.1 m to the end of the run"
 GROUND_TOLERANCE_M = -0.01
@@ -73,21 +72,25 @@ def compute_metrics(log: RunLog, *, scenario: str, info: str, duration_s: float,
     total_bytes = 0.0
     for cols in log.vehicles.values():
         total_bytes += float(np.nansum(cols["neighbour_bytes"]))
-    for sysid in log.follower_sysids:
-        cols = log.vehicles[sysid]
-        fmin, fmax = _rotor_extremes(cols)
-        out["followers"].append({
-            "sysid": sysid,
-            "time_to_formation_s": time_to_converge(cols["t_s"], cols["error_m"]),
-            "formation_error_final_m": float(cols["error_m"][-1]),
-            "rotor_min_rad_s": fmin, "rotor_max_rad_s": fmax,
-            "upper_solve_ms": summary_ms(cols["solve_ms"]),
-            "lower_solve_ms": summary_ms(cols["lower_solve_ms"]),
-        })
+    out["followers"] = [follower_entry(sysid, log.vehicles[sysid]) for sysid in log.follower_sysids]
     out["neighbour_bytes_per_s"] = total_bytes / span_s if span_s > 0 else 0.0
     if extra:
         out.update(extra)
     return out
+
+
+def follower_entry(sysid: int, cols: Mapping[str, np.ndarray]) -> dict[str, Any]:
+    """One follower's DESIGN.md section 7 entry from its run-log columns (also what a
+    follower-only process of a spread swarm writes, with no leader in its log)."""
+    fmin, fmax = _rotor_extremes(cols)
+    return {
+        "sysid": sysid,
+        "time_to_formation_s": time_to_converge(cols["t_s"], cols["error_m"]),
+        "formation_error_final_m": float(cols["error_m"][-1]),
+        "rotor_min_rad_s": fmin, "rotor_max_rad_s": fmax,
+        "upper_solve_ms": summary_ms(cols["solve_ms"]),
+        "lower_solve_ms": summary_ms(cols["lower_solve_ms"]),
+    }
 
 
 def write_metrics(path: Path, metrics: Mapping[str, Any]) -> None:

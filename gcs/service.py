@@ -506,9 +506,8 @@ class FormationService:
             self._send_neutral(s, link)
         for link in self.links.values():  # when each switches does not matter: all wait for t_0
             link.set_mode(FlightMode.OFFBOARD)
-        rate = max(l.sim_rate for l in self.links.values())
-        rtt = max((l.rtt_s for l in self.links.values() if l.rtt_s is not None), default=None)
-        now = max(l.sim_time_now_estimate() or l.telemetry().t_sim_s for l in self.links.values())
+        rate, rtt = self._rate_rtt()
+        now = self._sim_now(max(l.telemetry().t_sim_s for l in self.links.values()))
         # From rest on the ground step 0 is solved first and t_0 put after it (see _step);
         # in the air (a RESUME) t_0 comes first and the sample is predicted to it.
         self._from_rest = all(_at_rest(l.telemetry()) for l in self.links.values())
@@ -572,13 +571,12 @@ class FormationService:
         tm.begin_step()
         if self._info_next is not None and self._k_ref >= self._info_next[1]:
             self._switch_info(self._info_next[0])
-        rate = max(l.sim_rate for l in self.links.values())
+        rate, rtt = self._rate_rtt()
         if t_k is None:
             snaps = {s: link.telemetry() for s, link in self.links.items()}
             t_solve = max(sn.t_sim_s for sn in snaps.values())
             at = {s: sn.t_sim_s for s, sn in snaps.items()}  # no prediction: at rest
         else:
-            rtt = max((l.rtt_s for l in self.links.values() if l.rtt_s is not None), default=None)
             lead = tm.lead_s(rate, rtt, first=self._first_step)
             snaps = {s: link.wait_telemetry_after(t_k - lead - 1e-4, 5.0 + 5.0 * self.T)
                      for s, link in self.links.items()}
@@ -602,29 +600,34 @@ class FormationService:
             yaw_ref = self._solve_leader(t_solve, t_ref + ahead, views, snaps, at, decided, yaw_ref)
         resume = self._solve_followers(t_solve, views, snaps, at, heard, yaw_ref, decided)
         from_rest = t_k is None
-        if from_rest and self._t0_given is not None:  # the leader's t_0 (a spread swarm's follower process)
-            t_k = self._t_next = self._t0_given
-        elif from_rest:  # t_0 well clear of the setpoints' trip (the first lead, >= T/2): at rest, waiting is free
-            rtt = max((l.rtt_s for l in self.links.values() if l.rtt_s is not None), default=None)
-            t_k = self._t_next = tm.first_step_at(self._sim_now(t_solve), tm.lead_s(rate, rtt, first=True), rate)
-            # ... but not sent further ahead than a vehicle holds a timed setpoint (else it acts at once)
-            while self._sim_now(t_solve) < t_k - MAX_AHEAD_S and not self._stop.is_set():
-                self._stop.wait(0.002)
-        sent = {}
+        if from_rest:
+            t_k = self._t_next = self._t0_from_rest(t_solve, rate, rtt)
         if self._first_step:
             self._restamp_neutral(t_k)
-        for s, (args, pub, _row, _pv) in decided.items():  # send, then publish: everyone at k-1 for all
+        for s, (args, _pub, _row, _pv) in decided.items():  # send, then publish: everyone at k-1 for all
             self._send(s, args, self._stamp(s, t_k))
             if not from_rest:  # (a sample of a vehicle at rest is its state at t_0: no latency to speak of)
                 self._note_latency(t_k, s, snaps[s].t_sim_s)
         self._reengage(snaps, decided, t_k)
         self._resume(resume, t_k)
-        for s, (_args, pub, _row, _pv) in decided.items():
-            sent[s] = self._ports[s].publish_state(_WIRE[self.info], t_k, pub.x_tr, pub.u_plan)
+        sent = {s: self._ports[s].publish_state(_WIRE[self.info], t_k, pub.x_tr, pub.u_plan)
+                for s, (_args, pub, _row, _pv) in decided.items()}
         self.record.due(t_k, t_ref, {s: (row, pv, sent[s]) for s, (_a, _p, row, pv) in decided.items()})
         tm.end_step()
         self._first_step = False
         self._steps += 1
+
+    def _t0_from_rest(self, t_solve: float, rate: float, rtt: float | None) -> float:
+        """Step 0 from rest, solved: its t_0. In a spread swarm's follower process the leader's;
+        else the next grid point at least the first lead ahead (at rest, waiting is free), and
+        only once it is within MAX_AHEAD_S, which a vehicle holds a timed setpoint for."""
+        if self._t0_given is not None:
+            return self._t0_given
+        tm = self.timing
+        t_0 = tm.first_step_at(self._sim_now(t_solve), tm.lead_s(rate, rtt, first=True), rate)
+        while self._sim_now(t_solve) < t_0 - MAX_AHEAD_S and not self._stop.is_set():
+            self._stop.wait(0.002)
+        return t_0
 
     def _solve_leader(self, t_k, t_ref, views, snaps, at, decided, yaw_ref) -> float:
         """P1 on the leader's state predicted to ``at``; its decision into ``decided``; the yaw reference."""
@@ -691,6 +694,11 @@ class FormationService:
         if not self.config.compensate_latency or _at_rest(snap):
             return 0.0
         return max(0.0, at[snap.sysid] - snap.t_sim_s)
+
+    def _rate_rtt(self) -> tuple[float, float | None]:
+        """The vehicles' sim rate (speed-up) and the slowest link's round trip (wall s), if known."""
+        rate = max(l.sim_rate for l in self.links.values())
+        return rate, max((l.rtt_s for l in self.links.values() if l.rtt_s is not None), default=None)
 
     def _sim_now(self, default: float) -> float:
         """The vehicles' sim time now (the latest of the links' TIMESYNC estimates)."""

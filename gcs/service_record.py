@@ -26,13 +26,13 @@ import numpy as np
 from gcs.agents import angle_error_rad
 from gcs.control.follower_mpc import NeighbourData
 from gcs.control.formation import Formation
-from gcs.metrics import compute_metrics, summary_ms, time_to_converge, write_metrics
+from gcs.metrics import compute_metrics, follower_entry, summary_ms, write_metrics
 from gcs.runlog import RunLogWriter, make_row, read_run_log
 from gcs.service_support import advance_neighbour, view_of
 from gcs.service_timing import StepTiming
 from vehicles.dynamics import DynamicsModel
 
-__all__ = ["LATENCY_COLUMNS", "RunRecorder", "follower_metrics"]
+__all__ = ["LATENCY_COLUMNS", "RunRecorder"]
 
 log = logging.getLogger(__name__)
 
@@ -174,13 +174,7 @@ class RunRecorder:
                                       omega_limits_rad_s=omega_limits_rad_s, extra=extra)
         else:  # a follower-only process of a spread swarm: its followers' part of DESIGN.md 7
             metrics = {"scenario": scenario, "info": info, "duration_s": duration_s,
-                       "leader": None, "followers": [follower_metrics(s, rlog.vehicles[s])
+                       "leader": None, "followers": [follower_entry(s, rlog.vehicles[s])
                                                      for s in sorted(rlog.vehicles)], **extra}
         write_metrics(self.log_dir / f"metrics{self.suffix}.json", metrics)
 
-
-def follower_metrics(sysid: int, cols: Mapping[str, np.ndarray]) -> dict:
-    """One follower's DESIGN.md 7 entry from its run-log columns (no leader in this log)."""
-    return {"sysid": sysid, "time_to_formation_s": time_to_converge(cols["t_s"], cols["error_m"]),
-            "formation_error_final_m": float(cols["error_m"][-1]),
-            "upper_solve_ms": summary_ms(cols["solve_ms"])}

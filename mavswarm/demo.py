@@ -18,7 +18,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from mavswarm.formation import bus_from_args, config_from_args, free_tcp_port, run_service, scenario_from_args
+from mavswarm.formation import bus_from_args, config_from_args, run_service, scenario_from_args
+from sitl.ports import free_tcp_port
 from gcs.links.bus_config import BusConfig
 from gcs.service import FormationService
 from sitl.launcher import Swarm, SwarmConfig, SwarmInterrupted, default_ready_timeout_s

@@ -11,7 +11,6 @@ import argparse
 import dataclasses
 import logging
 import signal
-import socket
 import sys
 from pathlib import Path
 
@@ -22,15 +21,9 @@ from gcs.service import FormationService, ServiceConfig
 from sitl.ports import vehicle_port
 from sitl.scenarios import Scenario, resolve_scenario
 
-__all__ = ["run", "scenario_from_args", "scenario_resolver", "bus_from_args", "config_from_args", "free_tcp_port", "run_service"]
+__all__ = ["run", "scenario_from_args", "scenario_resolver", "bus_from_args", "config_from_args", "run_service"]
 
 log = logging.getLogger(__name__)
-
-
-def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def scenario_from_args(args: argparse.Namespace) -> Scenario:

@@ -1,8 +1,12 @@
-"""The one function that decides ports from system ids (DESIGN.md section 3)."""
+"""The one function that decides ports from system ids (DESIGN.md section 3), and a free
+TCP port for a Zenoh endpoint (demo, tests, benches; ``sitl.launcher.free_base_port`` finds
+a free block of UDP ports for a swarm)."""
 
 from __future__ import annotations
 
-__all__ = ["DEFAULT_BASE_PORT", "vehicle_port", "MAX_SYSID"]
+import socket
+
+__all__ = ["DEFAULT_BASE_PORT", "vehicle_port", "MAX_SYSID", "free_tcp_port"]
 
 DEFAULT_BASE_PORT = 14540
 MAX_SYSID = 250  # MAVLink system ids are 1..255; keep 251..255 for ground stations
@@ -16,3 +20,10 @@ def vehicle_port(sysid: int, base_port: int = DEFAULT_BASE_PORT) -> int:
     if not (1024 <= base_port and port <= 65535):
         raise ValueError(f"base port {base_port} gives port {port}, outside 1024..65535")
     return port
+
+
+def free_tcp_port(host: str = "127.0.0.1") -> int:
+    """A TCP port free on ``host`` right now (the OS picks it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]

@@ -138,6 +138,7 @@ class AutopilotConfig:
 _LANDED_AFTER_S = 0.5  # on the ground this long outside LAND -> ON_GROUND (idle in HOLD)
 _REJECT_EVENT_PERIOD_S = 1.0  # at most one STATUSTEXT per rejection reason per this long
 _MAX_EVENTS = 200  # undrained events beyond this are dropped (oldest first)
+_REMEMBERED = "not in OFFBOARD: not applied (remembered for the switch)"  # HOLD's reply to a setpoint
 _MAX_PENDING = 64  # timed setpoints waiting for their stamp (0.5 s ahead of a 100 Hz stream fits)
 _STAMP_TOL_S = 1e-6  # a stamp within this of a physics step is that step (ms stamps, 4 ms steps)
 
@@ -357,7 +358,7 @@ class Autopilot:
                 del self._pending[_MAX_PENDING:]  # full: the furthest ahead waits no more
                 self._setpoint_t = t_s  # the stream is alive (offboard loss failsafe)
                 if self._mode is FlightMode.HOLD:
-                    return Reply(CommandResult.DENIED, "not in OFFBOARD: not applied (remembered for the switch)")
+                    return Reply(CommandResult.DENIED, _REMEMBERED)
                 return Reply(CommandResult.ACCEPTED, f"applied at t = {at:.3f} s")
             if at > t_s + self.config.offboard_timeout_s:  # the sender's clock is not ours: nothing to plan on
                 return self._deny(t_s, f"setpoint rejected: stamped {at - t_s:.3f} s ahead (more than "
@@ -382,7 +383,7 @@ class Autopilot:
             self._setpoint, self._setpoint_t = sp, t_s
             return Reply(CommandResult.ACCEPTED)
         self._setpoint, self._setpoint_t = sp, t_s  # HOLD: remembered so OFFBOARD can be entered
-        return Reply(CommandResult.DENIED, "not in OFFBOARD: not applied (remembered for the switch)")
+        return Reply(CommandResult.DENIED, _REMEMBERED)
 
     def lockstep_due(self) -> float | None:
         """Lockstep (``timed_setpoints`` = 2): the simulated time of the next timed setpoint of a

@@ -243,11 +243,7 @@ class MavlinkLink:
         p = [float(v) for v in params] + [0.0] * (7 - len(params))
         if len(p) != 7:
             raise ValueError(f"COMMAND_LONG takes at most 7 params, got {len(params)}")
-        timeout_s = self.config.command_timeout_s if timeout_s is None else timeout_s
-        tries = self.config.command_tries if tries is None else tries
-        if not is_real(timeout_s) or timeout_s <= 0.0 or isinstance(tries, bool) or not isinstance(tries, int) \
-                or tries < 1:
-            raise ValueError(f"need timeout_s > 0 and tries >= 1, got {timeout_s!r}, {tries!r}")
+        timeout_s, tries = self._retry_policy(timeout_s, tries)
         with self._cond:
             lock = self._cmd_locks.setdefault(command, threading.Lock())
         with lock:  # MAVLink allows one outstanding command per id and target
@@ -298,11 +294,7 @@ class MavlinkLink:
             raise ValueError(f"parameter name must be 1..16 ASCII characters, got {name!r}")
         if not is_real(value) or not math.isfinite(value):
             raise ValueError(f"parameter {name} needs a finite number, got {value!r}")
-        timeout_s = self.config.command_timeout_s if timeout_s is None else timeout_s
-        tries = self.config.command_tries if tries is None else tries
-        if not is_real(timeout_s) or timeout_s <= 0.0 or isinstance(tries, bool) or not isinstance(tries, int) \
-                or tries < 1:
-            raise ValueError(f"need timeout_s > 0 and tries >= 1, got {timeout_s!r}, {tries!r}")
+        timeout_s, tries = self._retry_policy(timeout_s, tries)
         wanted = float(np.float32(value))  # REAL32 on the wire
         with self._param_lock:
             for attempt in range(tries):
@@ -408,6 +400,15 @@ class MavlinkLink:
             [float(c) for c in q_ned], 0.0, 0.0, 0.0, float(thrust_n) / f_max))
 
     # ----- internals -----
+
+    def _retry_policy(self, timeout_s: float | None, tries: int | None) -> tuple[float, int]:
+        """A request's (timeout per try, tries): the given ones, else the link's config."""
+        timeout_s = self.config.command_timeout_s if timeout_s is None else timeout_s
+        tries = self.config.command_tries if tries is None else tries
+        if not is_real(timeout_s) or timeout_s <= 0.0 or isinstance(tries, bool) or not isinstance(tries, int) \
+                or tries < 1:
+            raise ValueError(f"need timeout_s > 0 and tries >= 1, got {timeout_s!r}, {tries!r}")
+        return float(timeout_s), tries
 
     def _check_open(self) -> None:
         """Setpoints are fire-and-forget (a lost vehicle may come back), but not after close()."""

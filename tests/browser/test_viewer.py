@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import os
 import re
-import socket
 import subprocess
 import sys
 import tempfile
@@ -23,6 +22,7 @@ from gcs.links.bus_config import BusConfig
 from gcs.links.codec import WireMode
 from gcs.links.command_codec import CommandCode
 from gcs.links.zenoh_bus import poll_until
+from sitl.ports import free_tcp_port
 from tests.browser.swarm_fixture import SCENARIO, SPEEDUP, SwarmFixture
 
 CHROMIUM = "/usr/bin/chromium"
@@ -39,11 +39,6 @@ pytestmark = [
                        reason=f"{CHROMIUM} is absent (apt-get install chromium)"),
 ]
 
-
-def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture

@@ -14,8 +14,8 @@ import time
 import pytest
 
 from sitl.launcher import free_base_port
-from tests.browser.test_viewer import (CHROMIUM, DEADLINE_S, REPO, browser, free_tcp_port,  # noqa: F401
-                                       pytestmark)
+from sitl.ports import free_tcp_port
+from tests.browser.test_viewer import CHROMIUM, DEADLINE_S, REPO, browser, pytestmark  # noqa: F401
 
 N_VEHICLES = 3  # the line scenario (Example One)
 

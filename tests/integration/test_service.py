@@ -14,7 +14,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -25,7 +24,8 @@ import psutil
 import pytest
 
 from gcs.runlog import read_run_log
-from sitl.launcher import Swarm, SwarmConfig
+from sitl.launcher import Swarm, SwarmConfig, free_base_port
+from sitl.ports import free_tcp_port
 from sitl.scenarios import builtin_scenario
 from tests.procs import REPO
 
@@ -33,35 +33,6 @@ os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil  # noqa: E402
 
 pytestmark = pytest.mark.timeout(240)
-
-
-def free_base_port(n: int) -> int:
-    """A base such that UDP base+1..base+n are free now."""
-    for _ in range(50):
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            s.bind(("127.0.0.1", 0))
-            base = s.getsockname()[1] - 1
-        if base + n > 65000:
-            continue
-        socks = []
-        try:
-            for k in range(2, n + 1):
-                t = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(t)
-                t.bind(("127.0.0.1", base + k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for t in socks:
-                t.close()
-    raise RuntimeError("no free block of UDP ports")
-
-
-def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Proc:
