@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -21,8 +20,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tests"))
 
-from gcs.links.mavlink_link import MavlinkLink  # noqa: E402
 from procs import VehicleProc  # noqa: E402
+
+from gcs.links.mavlink.link import MavlinkLink  # noqa: E402
 
 
 def _thread_cpu_s(proc: psutil.Process, native_id: int) -> float:
@@ -41,6 +41,7 @@ def main() -> int:
         with MavlinkLink(1, vp.port) as link:
             link.wait_connected(60.0)
             link.wait_telemetry_after(0.5, 60.0)
+            assert link._thread is not None  # a link of its own (no hub): its own receive thread
             tid = link._thread.native_id
             me = psutil.Process()
             rx0 = sum(link.rx_counts.values())

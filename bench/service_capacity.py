@@ -20,10 +20,17 @@ For each N (vehicles, ``--ns``, default 3 6 11 16 21) this runs, as a user would
 "Real time" here: p95 of the step lateness below 0.1 T (30 ms), no step later than T, and
 the same vehicles formed as offline (a V of 10 followers needs ~22 s to form, offline too);
 ``dttf`` says how faithfully. (Late setpoints are waited for by the vehicles, lockstep: they cost
-real time, which is what this measures, not fidelity, which ``dttf`` shows.) Stepping stops after the first N that is not (``--keep-going`` not).
+real time, which is what this measures, not fidelity, which ``dttf`` shows.)
+Stepping stops after the first N that is not (``--keep-going`` not).
 The machine may be shared: the load average is printed with every row.
 
     .venv/bin/python bench/service_capacity.py [--ns 3 6 11] [--duration 20] [--json FILE]
+    .venv/bin/python bench/service_capacity.py --scale [--duration 30] [--json FILE]
+
+``--scale`` prints issue 11's table (N = 10 ... 250 vehicles, a grid on the line): the
+real-time factor (min / median over the vehicles), CPU per vehicle (the vehicle hosts' and
+the service's CPU over the run / N), the step lateness and transport p95, the followers
+formed, and the largest |live - offline| time to formation (metrics.json of each demo).
 """
 
 from __future__ import annotations
@@ -43,11 +50,11 @@ REPO = Path(__file__).resolve().parents[1]
 T_S = 0.3
 
 
-def run_one(n: int, duration_s: float, scenario: str, info: str, out: Path) -> dict:
+def run_one(n: int, duration_s: float, scenario: str, info: str, out: Path, shape: str = "v") -> dict:
     """One demo run with N vehicles; its figures (a dict, JSON-ready)."""
     log_dir = out / f"n{n}"
     cmd = [sys.executable, "-m", "mavswarm", "demo", "--headless", f"--scenario={scenario}",
-           f"--followers={n - 1}", f"--info={info}", "--speedup=1", f"--duration={duration_s}",
+           f"--followers={n - 1}", f"--shape={shape}", f"--info={info}", "--speedup=1", f"--duration={duration_s}",
            f"--base-port={free_base_port(n)}", f"--log-dir={log_dir}", "--log-level=WARNING"]
     load0 = os.getloadavg()[0]
     t0 = time.monotonic()
@@ -66,8 +73,12 @@ def run_one(n: int, duration_s: float, scenario: str, info: str, out: Path) -> d
         row["error"] = f"no metrics.json: {e}"
         return row
     fol = m["followers"]
+    if m.get("leader") is None or not fol:  # the run never flew (e.g. a refused ARM): what it says
+        row.update({"error": f"no flight (control steps {m.get('control_steps')})",
+                    "real_time_factor": m.get("real_time_factor"), "cpu": m.get("cpu")})
+        return row
     ttf = [f["time_to_formation_s"] for f in fol]
-    off = offline_metrics(n, duration_s, scenario, info, out)
+    off = offline_metrics(n, duration_s, scenario, info, out, shape)
     live_t = {1: m["leader"]["time_to_track_s"], **{f["sysid"]: f["time_to_formation_s"] for f in fol}}
     off_t = {1: off["leader"]["time_to_track_s"], **{f["sysid"]: f["time_to_formation_s"] for f in off["followers"]}}
     diffs = [abs(live_t[k] - off_t[k]) for k in live_t if live_t[k] is not None and off_t.get(k) is not None]
@@ -83,7 +94,12 @@ def run_one(n: int, duration_s: float, scenario: str, info: str, out: Path) -> d
         "followers_formed": sum(t is not None for t in ttf), "followers": len(fol),
         "worst_time_to_formation_s": None if None in ttf else max(ttf),
         "offboard_reentries": m.get("offboard_reentries"), "stale_events": m.get("stale_events"),
+        "real_time_factor": m.get("real_time_factor"), "cpu": m.get("cpu"),
+        "held_followers": m.get("held_followers"),
     })
+    cpu = m.get("cpu") or {}
+    row["cpu_per_vehicle_pct"] = {k: None if v.get("percent") is None else round(v["percent"] / n, 3)
+                                  for k, v in cpu.items()}
     late = row["control_step_late_ms"] or {}
     frac = row["control_steps_late_fraction"] or {}
     row["real_time"] = bool(rc == 0 and late.get("p95") is not None and late["p95"] < 0.1 * T_S * 1e3
@@ -91,13 +107,14 @@ def run_one(n: int, duration_s: float, scenario: str, info: str, out: Path) -> d
     return row
 
 
-def offline_metrics(n: int, duration_s: float, scenario: str, info: str, out: Path) -> dict:
+def offline_metrics(n: int, duration_s: float, scenario: str, info: str, out: Path, shape: str = "v") -> dict:
     """``mavswarm simulate`` of the demo's scenario (N - 1 followers, same duration)."""
-    from gcs.control.follower_mpc import InfoPattern
+    from gcs.control.info import InfoPattern
+    from gcs.control.shapes import FormationShape
     from sitl.offline import OfflineConfig, simulate_to_dir
     from sitl.scenarios import builtin_scenario
 
-    sc = builtin_scenario(scenario).with_followers(n - 1)
+    sc = builtin_scenario(scenario).with_followers(n - 1, shape=FormationShape(shape))
     return simulate_to_dir(OfflineConfig(sc, InfoPattern(info), duration_s), out / f"offline-n{n}", figures=False)
 
 
@@ -111,10 +128,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=20.0, help="simulated seconds per run")
     ap.add_argument("--scenario", default="spiral")
     ap.add_argument("--info", default="full", choices=["full", "limited"])
+    ap.add_argument("--shape", default="v", choices=["v", "grid", "ring"], help="the followers' formation")
+    ap.add_argument("--scale", action="store_true",
+                    help="issue 11's table: N = 10 25 50 100 150 250 on the line in a grid, every N "
+                         "(--keep-going), with the real-time factor and CPU columns")
     ap.add_argument("--keep-going", action="store_true", help="do not stop after the first N that fails")
     ap.add_argument("--out", type=Path, default=None, help="keep the run logs here (default: a temp dir)")
     ap.add_argument("--json", type=Path, default=None, help="write all rows to this file")
     args = ap.parse_args(argv)
+    if args.scale:
+        if args.ns == ap.get_default("ns"):
+            args.ns = [10, 25, 50, 100, 150, 250]
+        if args.scenario == ap.get_default("scenario"):
+            args.scenario = "line"
+        if args.shape == ap.get_default("shape"):
+            args.shape = "grid"
+        args.keep_going = True
+        return scale_table(args)
     if any(n < 2 for n in args.ns):
         raise SystemExit("every N needs a leader and at least one follower (N >= 2)")
     out = args.out or Path(tempfile.mkdtemp(prefix="service-capacity-"))
@@ -124,12 +154,13 @@ def main(argv: list[str] | None = None) -> int:
     print(" N  rc  late med/p95/max ms  >0.1T  >T   transport med/p95 ms  lead err  worst err  formed  worst ttf  dttf"
           "  load")
     for n in args.ns:
-        r = run_one(n, args.duration, args.scenario, args.info, out)
+        r = run_one(n, args.duration, args.scenario, args.info, out, args.shape)
         rows.append(r)
         if "error" in r:
             print(f"{n:2d}  {r['rc']}  {r['error']}", flush=True)
         else:
-            late, lat, fr = r["control_step_late_ms"] or {}, r["transport_ms"] or {}, r["control_steps_late_fraction"] or {}
+            late, lat = r["control_step_late_ms"] or {}, r["transport_ms"] or {}
+            fr = r["control_steps_late_fraction"] or {}
             print(f"{n:2d}  {r['rc']:2d}  {_fmt(late.get('median'))}/{_fmt(late.get('p95'))}/{_fmt(late.get('max'))}"
                   f"  {_fmt(fr.get('over_0.1T'), 3)}  {_fmt(fr.get('over_1T'), 3)}"
                   f"  {_fmt(lat.get('median'))}/{_fmt(lat.get('p95'))}"
@@ -144,6 +175,35 @@ def main(argv: list[str] | None = None) -> int:
     print(f"largest N in real time: {max(ok) if ok else None}")
     if args.json:
         args.json.write_text(json.dumps({"rows": rows, "largest_real_time": max(ok) if ok else None}, indent=2) + "\n")
+    return 0
+
+
+def scale_table(args: argparse.Namespace) -> int:
+    """Issue 11's table: one demo per N, every N, the columns of the issue."""
+    out = args.out or Path(tempfile.mkdtemp(prefix="service-scale-"))
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"logs in {out}; {args.scenario}, {args.shape}, {args.duration:g} s, T = {T_S} s; {os.cpu_count()} cpus, "
+          f"load {os.getloadavg()[0]:.2f}", flush=True)
+    print("|   N | RTF min / median | CPU % per vehicle (hosts + service) | step late p95 ms | transport p95 ms "
+          "| formed / total | max abs(live - offline) ttf s | load before -> after |")
+    print("|---|---|---|---|---|---|---|---|")
+    rows = []
+    for n in args.ns:
+        r = run_one(n, args.duration, args.scenario, args.info, out, args.shape)
+        rows.append(r)
+        if "error" in r:
+            print(f"| {n} | {r['error']} (rc {r['rc']}) | | | | | | {r['load_before']} -> {r['load_after']} |",
+                  flush=True)
+            continue
+        rtf = r["real_time_factor"] or {}
+        cpu = r["cpu_per_vehicle_pct"]
+        late, tr = r["control_step_late_ms"] or {}, r["transport_ms"] or {}
+        print(f"| {n} | {_fmt(rtf.get('min'), 3)} / {_fmt(rtf.get('median'), 3)} "
+              f"| {_fmt(cpu.get('vehicle_host'), 2)} + {_fmt(cpu.get('service'), 2)} "
+              f"| {_fmt(late.get('p95'))} | {_fmt(tr.get('p95'))} | {r['followers_formed']} / {r['followers']} "
+              f"| {_fmt(r['dttf_s'])} | {r['load_before']} -> {r['load_after']} |", flush=True)
+    if args.json:
+        args.json.write_text(json.dumps({"rows": rows}, indent=2) + "\n")
     return 0
 
 

@@ -2,8 +2,9 @@
 
 Two figures:
 
-1. CPU per vehicle process at real time: psutil ``cpu_percent`` of each vehicle over a
-   window (default 15 s), for N = 1 and N = 10 (``--cpu-ns``).
+1. CPU per vehicle at real time: psutil ``cpu_percent`` of every vehicle host over a window
+   (default 15 s), summed and divided by N, for N = 1 and N = 10 (``--cpu-ns``); "max" is
+   the busiest host process.
 2. Capacity: N is stepped up (``--rtf-ns``); for each N the real-time factor of every
    vehicle is d(sim time)/d(wall time) over a window (default 12 s), with sim time read
    from ``time_boot_ms`` of its ATTITUDE (or SYSTEM_TIME) messages, divided by the
@@ -41,9 +42,9 @@ from pathlib import Path
 import psutil
 
 os.environ["MAVLINK20"] = "1"
-from pymavlink.dialects.v20 import common  # noqa: E402
+from pymavlink.dialects.v20 import common
 
-from sitl.launcher import free_base_port  # noqa: E402
+from sitl.launcher import free_base_port
 
 REPO = Path(__file__).resolve().parents[1]
 SETTLE_LAG_S = 0.1
@@ -131,7 +132,8 @@ class SitlRun:
         self.base = free_base_port(n)
         self.cmd = [sys.executable, "-m", "mavswarm", "sitl", "--vehicles", str(n),
                     "--base-port", str(self.base), "--speedup", repr(speedup), "--model", model,
-                    "--ready-timeout", repr(ready_timeout_s), "--log-level", "WARNING"]
+                    "--ready-timeout", repr(ready_timeout_s), "--log-level", "WARNING",
+                    "--no-signing"]  # the probes' commands are unsigned; figures comparable with earlier runs
         t0 = time.monotonic()
         self.proc = subprocess.Popen(self.cmd, cwd=REPO, stdout=subprocess.PIPE,
                                      stdin=subprocess.DEVNULL)
@@ -206,7 +208,7 @@ def measure_cpu(n: int, window_s: float, args: argparse.Namespace) -> CpuFigure:
         psutil.cpu_percent(None)
         probe.idle(window_s)
         per = [p.cpu_percent(None) for p in procs]
-        return CpuFigure(n, window_s, statistics.fmean(per), max(per), psutil.cpu_percent(None),
+        return CpuFigure(n, window_s, sum(per) / n, max(per), psutil.cpu_percent(None),
                          os.getloadavg()[0], run.startup_s)
     finally:
         probe.close()
@@ -277,7 +279,7 @@ def main(argv: list[str] | None = None) -> int:
     for n in args.cpu_ns:
         fig = measure_cpu(n, args.cpu_window, args)
         report["cpu"].append(asdict(fig))
-        print(f"cpu  N={n:3d}  per vehicle mean {fig.cpu_percent_mean:5.1f} %  max "
+        print(f"cpu  N={n:3d}  per vehicle {fig.cpu_percent_mean:5.2f} %  busiest host "
               f"{fig.cpu_percent_max:5.1f} %  (machine {fig.machine_cpu_percent:.0f} %, "
               f"load {fig.loadavg_1m:.2f}, start-up {fig.startup_s:.1f} s)", flush=True)
     largest = None

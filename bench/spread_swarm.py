@@ -11,7 +11,7 @@ What a user does to spread the formation service over processes (or machines):
    --zenoh-connect tcp/127.0.0.1:P1`` for each follower S (Zenoh gossip meshes the peers).
 
 Every agent process writes ``run-<S>.csv`` and ``metrics-<S>.json`` to its own log
-directory; this prints, per agent, the final error, the time to track/formation (DESIGN.md
+directory; this prints, per agent, the final error, the time to track/formation (docs/metrics.md
 section 7: stays below 0.1 m to the end) next to what ``mavswarm simulate`` gives for the same
 scenario (the offline runner, in this process), the control steps' lateness and the latency.
 
@@ -117,7 +117,7 @@ def fly(n_followers: int, speedup: float, duration_s: float, info: str, out: Pat
                                *common], out / f"agent-{s}.log")
         t0 = time.monotonic()
         deadline = t0 + duration_s / speedup * 3 + 120
-        for s, a in agents.items():
+        for a in agents.values():
             a.p.wait(max(1.0, deadline - time.monotonic()))
         wall = time.monotonic() - t0
     finally:
@@ -149,7 +149,7 @@ def fly(n_followers: int, speedup: float, duration_s: float, info: str, out: Pat
 
 def offline_times(n_followers: int, duration_s: float, info: str, out: Path) -> dict[int, float | None]:
     """sysid -> time to track/formation of the same scenario flown by ``mavswarm simulate``."""
-    from gcs.control.follower_mpc import InfoPattern
+    from gcs.control.info import InfoPattern
     from sitl.offline import OfflineConfig, simulate_to_dir
 
     sc = builtin_scenario("spiral").with_followers(n_followers)
@@ -193,7 +193,8 @@ def main(argv: list[str] | None = None) -> int:
         late, lat = e["late_ms"] or {}, e["latency_ms"] or {}
         f = lambda v: "-" if v is None else f"{v:.1f}"  # noqa: E731
         print(f"{s:5d}  {e['rc']}  {f(e['time_to_s']):>9}  {f(e['offline_time_to_s']):>9}  {e['error_final_m']:.4f}  "
-              f"{f(late.get('p95'))}/{f(late.get('max'))}  {f(lat.get('median'))}/{f(lat.get('p95'))}  {e['stale_events']}  {e['holds']}/{e['resumes']}")
+              f"{f(late.get('p95'))}/{f(late.get('max'))}  {f(lat.get('median'))}/{f(lat.get('p95'))}  "
+              f"{e['stale_events']}  {e['holds']}/{e['resumes']}")
     print("all converged" if r["all_formed"] else "NOT all converged")
     if args.json:
         args.json.write_text(json.dumps(r, indent=2) + "\n")

@@ -5,7 +5,7 @@ gcs/service_timing.py) instead of whenever solve and link let them arrive: appli
 arrival, a step acts ms late with ms of jitter. This re-runs the offline
 loop of :mod:`sitl.offline` (same vehicles, agents and neighbour codec) with each step's
 sample-and-apply instant moved by a few ms and prints the leader's time_to_track and the
-followers' time_to_formation (DESIGN.md 7, 0.1 m threshold):
+followers' time_to_formation (docs/metrics.md, 0.1 m threshold):
 
 - ``shift``: the whole grid after step 0 moved by -12 ... +20 ms (a misestimated t_0);
 - ``jitter N``: each step moved by a random multiple of 4 ms in [-8, 8] ms, N seeds.
@@ -24,7 +24,7 @@ from gcs.agents import FollowerAgent, LeaderAgent, initial_neighbour_data
 from gcs.control.follower_mpc import FollowerMpcConfig, InfoPattern
 from gcs.control.leader_nmpc import LeaderMpcConfig
 from gcs.metrics import time_to_converge
-from sitl.offline import SimVehicle, _LoopbackBus
+from sitl.offline import SimVehicles, _LoopbackBus
 from sitl.scenarios import builtin_scenario
 from vehicles.autopilot import Arm, AttitudeSetpoint, AutopilotConfig, FlightMode, RotorSetpoint, SetMode
 from vehicles.dynamics import DynamicsModel
@@ -36,36 +36,36 @@ def run(offsets_s, info=InfoPattern.FULL, duration=20.0) -> list[float | None]:
     (k >= 1); [time_to_track, time_to_formation of 2, of 3] over ``duration`` s."""
     sc = builtin_scenario("line"); T = 0.3; dt = 0.004
     fcfg = FollowerMpcConfig(info=info)
-    veh = {s.sysid: SimVehicle(s.sysid, p, DynamicsModel.PAPER, s.p_enu_m, s.yaw_rad, AutopilotConfig()) for s in sc.starts}
+    veh = SimVehicles(sc.starts, p, DynamicsModel.PAPER, AutopilotConfig())
     leader = LeaderAgent(1, p, sc.reference, info, LeaderMpcConfig())
     fol = {i: FollowerAgent(i, p, sc.formation.offsets(i), fcfg) for i in sc.formation.followers}
     slots = sc.formation.slots(); bus = _LoopbackBus(info)
-    for s, v in veh.items():
-        bus.latest[s] = initial_neighbour_data(s, v.view, 0.0, T, fcfg.horizon, info)
-        v.command(0.0, Arm(True))
-        v.autopilot.handle(0.0, RotorSetpoint(np.zeros(4)) if s == 1 else AttitudeSetpoint(np.array([1.0,0,0,0]), 0.0))
-        v.command(0.0, SetMode(FlightMode.OFFBOARD))
+    for s in veh.sysids:
+        bus.latest[s] = initial_neighbour_data(s, veh.view(s), 0.0, T, fcfg.horizon, info)
+        veh.command(s, Arm(True))
+        veh.command(s, RotorSetpoint(np.zeros(4)) if s == 1 else AttitudeSetpoint(np.array([1.0,0,0,0]), 0.0))
+        veh.command(s, SetMode(FlightMode.OFFBOARD))
     n = int(duration / T) + 1
-    tick = 0; err = {s: [] for s in veh}; ts = []
+    tick = 0; err = {s: [] for s in veh.sysids}; ts = []
     for k in range(n):
         s_k = k * T + (offsets_s[k] if k > 0 else 0.0)
         target_tick = int(round(s_k / dt))
         while tick < target_tick:
-            for v in veh.values(): v.step(tick * dt, dt)
+            veh.advance(1)
             tick += 1
         t = tick * dt
-        ls = leader.step(t, veh[1].view, time.perf_counter)
-        veh[1].autopilot.handle(t, RotorSetpoint(ls.omega_rad_s))
+        ls = leader.step(t, veh.view(1), time.perf_counter)
+        veh.command(1, RotorSetpoint(ls.omega_rad_s))
         heard = dict(bus.latest); fs = {}
         for i, a in fol.items():
-            fs[i] = a.step(t, veh[i].view, heard, float(ls.euler_ref_rad[2]), time.perf_counter)
-            veh[i].autopilot.handle(t, AttitudeSetpoint(fs[i].q_wxyz_enu_flu, fs[i].thrust_n))
+            fs[i] = a.step(t, veh.view(i), heard, float(ls.euler_ref_rad[2]), time.perf_counter)
+            veh.command(i, AttitudeSetpoint(fs[i].q_wxyz_enu_flu, fs[i].thrust_n))
         bus.publish(ls.published)
-        for i, f in fs.items(): bus.publish(f.published)
+        for f in fs.values(): bus.publish(f.published)
         ts.append(k * T)
-        err[1].append(float(np.linalg.norm(veh[1].view.p_enu_m - ls.p_ref_enu_m)))
-        for i in fol: err[i].append(float(np.linalg.norm(veh[i].view.p_enu_m - veh[1].view.p_enu_m - slots[i])))
-    return [time_to_converge(np.array(ts), np.array(err[s])) for s in sorted(veh)]
+        err[1].append(float(np.linalg.norm(veh.view(1).p_enu_m - ls.p_ref_enu_m)))
+        for i in fol: err[i].append(float(np.linalg.norm(veh.view(i).p_enu_m - veh.view(1).p_enu_m - slots[i])))
+    return [time_to_converge(np.array(ts), np.array(err[s])) for s in sorted(veh.sysids)]
 
 
 def main(argv: list[str]) -> int:

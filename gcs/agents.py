@@ -7,7 +7,9 @@ need. No I/O and no clock here: the caller passes the simulated time and a timer
 
 - :class:`LeaderAgent` runs P1 and commands rotor speeds (SET_ACTUATOR_CONTROL_TARGET).
 - :class:`FollowerAgent` runs P2 or P3 and commands attitude + thrust by eq. (21)
-  (SET_ATTITUDE_TARGET); the vehicle's onboard P4 tracks it.
+  (SET_ATTITUDE_TARGET); the vehicle's onboard P4 tracks it. It keeps d_safe from its
+  neighbours and from every other vehicle whose latest data the caller passes as ``others``
+  (``docs/follower-control.md``, "Collision avoidance").
 
 Both publish in the followers' currency (x_tr = [p, v], plan of u_tr), the leader through
 eq. (5) on its predicted plan (:func:`leader_translational_plan`).
@@ -16,13 +18,21 @@ eq. (5) on its predicted plan (:func:`leader_translational_plan`).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass
-from typing import Callable, Mapping
 
 import numpy as np
 
-from gcs.control.follower_mpc import (FollowerMpc, FollowerMpcConfig, FollowerMpcResult, InfoPattern,
-                                      NeighbourData, attitude_setpoint_from_u_tr, leader_translational_plan)
+from gcs.control.follower_model import FollowerFormulation, lag_state, propagate_lag
+from gcs.control.follower_mpc import (
+    FollowerMpc,
+    FollowerMpcConfig,
+    FollowerMpcResult,
+    InfoPattern,
+    NeighbourData,
+    attitude_setpoint_from_u_tr,
+    leader_translational_plan,
+)
 from gcs.control.leader_nmpc import LeaderMpc, LeaderMpcConfig, LeaderMpcResult
 from gcs.control.references import Reference
 from vehicles import frames
@@ -82,6 +92,12 @@ class LeaderAgent:
         self.mpc = LeaderMpc(params, config)
         self.config = config
 
+    def prepare(self, t_s: float, state: KinematicView, t_ref_s: float | None = None) -> None:
+        """Warm up P1 before the run (see :meth:`LeaderMpc.prepare`): the first ``step`` at
+        ``t_s`` is then warm. Optional: without it the first step starts cold."""
+        tr = t_s if t_ref_s is None else t_ref_s
+        self.mpc.prepare(leader_state(state), self.reference.stacked(tr, self.config.sample_s, self.config.horizon))
+
     def step(self, t_s: float, state: KinematicView, timer: Timer, t_ref_s: float | None = None) -> LeaderStep:
         """``t_ref_s``: where on the reference this step is (default ``t_s``; a paused
         scenario resumes where it stopped)."""
@@ -102,22 +118,40 @@ class FollowerAgent:
     """Follower i: P2/P3 on its neighbours' data; commands attitude and thrust (eq. (21))."""
 
     def __init__(self, sysid: int, params: QuadParams, offsets: Mapping[int, np.ndarray],
-                 config: FollowerMpcConfig) -> None:
+                 config: FollowerMpcConfig, cooperative: Collection[int] = ()) -> None:
+        """``cooperative``: the vehicles that avoid this one too (the other followers): each
+        takes half of a separation; any other vehicle (the leader) is avoided in full."""
         self.sysid, self.params = sysid, params
         self.mpc = FollowerMpc(params, offsets, config)
         self.config = config
+        self.cooperative = frozenset(int(j) for j in cooperative) - {sysid}
+        self._thrust_n = params.mass_kg * params.g_m_s2  # the last commanded thrust and u_tr (the lag state's)
+        self._u_tr = np.zeros(3)
 
     @property
     def neighbours(self) -> tuple[int, ...]:
         return tuple(self.mpc.offsets)
 
     def step(self, t_s: float, state: KinematicView, neighbours: Mapping[int, NeighbourData],
-             yaw_ref_rad: float, timer: Timer, now_s: float | None = None) -> FollowerStep:
+             yaw_ref_rad: float, timer: Timer, now_s: float | None = None,
+             others: Mapping[int, NeighbourData] | None = None, attitude_age_s: float = 0.0) -> FollowerStep:
+        """One P2/P3 step. ``others``: the latest data of vehicles outside the neighbour set
+        (any sysid; this follower's own entry is ignored), to keep d_safe from.
+        ``attitude_age_s``: how old the attitude and rates of ``state`` are at ``t_s`` (a live
+        sample predicted forward only in position and velocity): the lag state is carried
+        over that time by the lag model under the input in force."""
         x_tr = translational_state(state)
+        lag = None
+        if self.mpc.formulation is FollowerFormulation.LAG_AWARE:
+            lag = propagate_lag(lag_state(state, self._thrust_n, self.params), self._u_tr, attitude_age_s,
+                                self.mpc.config.lag)
+        other = None if others is None else {j: d for j, d in others.items() if j != self.sysid}
         t0 = timer()
-        res = self.mpc.solve(x_tr, neighbours, now_s=now_s)
+        res = self.mpc.solve(x_tr, neighbours, now_s=now_s, lag_state=lag, others=other,
+                             cooperative=self.cooperative)
         solve_s = timer() - t0
         thrust, q, eul = attitude_setpoint_from_u_tr(res.u_tr, yaw_ref_rad, self.params)
+        self._thrust_n, self._u_tr = thrust, res.u_tr
         pub = NeighbourData.publish(self.sysid, x_tr, res.plan, t_s, self.config.info)
         return FollowerStep(thrust, q, eul, res, pub, solve_s)
 

@@ -1,28 +1,22 @@
-"""metrics.json (DESIGN.md section 7), computed from a run log (:mod:`gcs.runlog`)."""
+"""metrics.json (docs/metrics.md), computed from a run log (:mod:`gcs.runlog`)."""
 
 from __future__ import annotations
 
 import json
+import math
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
+from gcs.control.convergence import CONVERGED_BELOW_M, time_to_converge
 from gcs.runlog import RunLog
 
-__all__ = ["CONVERGED_BELOW_M", "time_to_converge", "summary_ms", "compute_metrics", "follower_entry", "write_metrics"]
+__all__ = ["CONVERGED_BELOW_M", "time_to_converge", "summary_ms", "compute_metrics", "follower_entry", "write_metrics",
+           "min_separation"]
 
-CONVERGED_BELOW_M = 0.1  # DESIGN.md 7: "stays below 0.1 m to the end of the run"
-GROUND_TOLERANCE_M = -0.01
-
-
-def time_to_converge(t_s: np.ndarray, error: np.ndarray, below: float = CONVERGED_BELOW_M) -> float | None:
-    """The first time after which ``error`` stays below ``below`` to the end (None if never)."""
-    t_s, error = np.asarray(t_s, float), np.asarray(error, float)
-    if len(t_s) == 0 or not error[-1] < below:
-        return None
-    above = np.nonzero(~(error < below))[0]
-    return round(float(t_s[0] if len(above) == 0 else t_s[min(above[-1] + 1, len(t_s) - 1)]), 6)
+GROUND_TOLERANCE_M = -0.01  # below this height a row counts as a constraint violation
 
 
 def summary_ms(values_ms: np.ndarray) -> dict[str, float | None]:
@@ -43,7 +37,7 @@ def _rotor_extremes(cols: Mapping[str, np.ndarray]) -> tuple[float, float]:
 def compute_metrics(log: RunLog, *, scenario: str, info: str, duration_s: float,
                     omega_limits_rad_s: tuple[float, float] = (0.0, 600.0),
                     extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """The DESIGN.md section 7 dictionary (plus extra keys) for one recorded run."""
+    """The docs/metrics.md dictionary (plus extra keys) for one recorded run."""
     lead = log.vehicles[log.leader_sysid]
     lo_lim, hi_lim = omega_limits_rad_s
     violations = 0
@@ -74,13 +68,67 @@ def compute_metrics(log: RunLog, *, scenario: str, info: str, duration_s: float,
         total_bytes += float(np.nansum(cols["neighbour_bytes"]))
     out["followers"] = [follower_entry(sysid, log.vehicles[sysid]) for sysid in log.follower_sysids]
     out["neighbour_bytes_per_s"] = total_bytes / span_s if span_s > 0 else 0.0
+    out.update(min_separation(log))
     if extra:
         out.update(extra)
     return out
 
 
+_SUBSTEPS = 16  # points per logged interval at which the separation is evaluated
+
+
+def _pair_min(t: np.ndarray, r: np.ndarray, v: np.ndarray) -> tuple[float, float]:
+    """Smallest |r| over the rows and the cubic Hermite curves between them, and when."""
+    dist = np.linalg.norm(r, axis=1)
+    k = int(np.argmin(dist))
+    best, when = float(dist[k]), float(t[k])
+    if len(t) > 1:
+        s = np.linspace(0.0, 1.0, _SUBSTEPS + 1)[1:-1, None, None]  # interior points of each interval
+        dt = np.diff(t)[None, :, None]
+        seg = ((2 * s**3 - 3 * s**2 + 1) * r[None, :-1] + (s**3 - 2 * s**2 + s) * dt * v[None, :-1]
+               + (-2 * s**3 + 3 * s**2) * r[None, 1:] + (s**3 - s**2) * dt * v[None, 1:])
+        d = np.linalg.norm(seg, axis=2)
+        j, m = np.unravel_index(int(np.argmin(d)), d.shape)
+        if d[j, m] < best:
+            best, when = float(d[j, m]), float(t[m] + s[j, 0, 0] * (t[m + 1] - t[m]))
+    return best, when
+
+
+def min_separation(log: RunLog) -> dict[str, Any]:
+    """The smallest distance between any two vehicles of the log, with the pair and the time.
+
+    Rows of two vehicles are matched by time; between two matched rows (normally one control
+    sample apart) each relative position is the cubic Hermite curve through the logged
+    positions and velocities, evaluated at ``_SUBSTEPS`` points, so a close pass between
+    samples is not missed. All three keys are None for a log with fewer than two vehicles.
+    """
+    ids = sorted(log.vehicles)
+    out: dict[str, Any] = {"min_separation_m": None, "min_separation_pair": None, "min_separation_t_s": None}
+    value = math.inf
+    cols = {i: log.vehicles[i] for i in ids}
+    for k, a in enumerate(ids):
+        for b in ids[k + 1:]:
+            ta, tb = np.round(cols[a]["t_s"], 6), np.round(cols[b]["t_s"], 6)
+            t, ia, ib = np.intersect1d(ta, tb, return_indices=True)
+            if len(t) == 0:
+                continue
+            r = np.column_stack([cols[a][c][ia] - cols[b][c][ib] for c in ("x_m", "y_m", "z_m")])
+            v = np.column_stack([cols[a][c][ia] - cols[b][c][ib] for c in ("vx_m_s", "vy_m_s", "vz_m_s")])
+            if not (np.isfinite(r).all() and np.isfinite(v).all()):
+                keep = np.isfinite(r).all(axis=1) & np.isfinite(v).all(axis=1)
+                t, r, v = t[keep], r[keep], v[keep]
+                if len(t) == 0:
+                    continue
+            dist, when = _pair_min(t, r, v)
+            if dist < value:
+                value = dist
+                out = {"min_separation_m": round(dist, 4), "min_separation_pair": [a, b],
+                       "min_separation_t_s": round(when, 3)}
+    return out
+
+
 def follower_entry(sysid: int, cols: Mapping[str, np.ndarray]) -> dict[str, Any]:
-    """One follower's DESIGN.md section 7 entry from its run-log columns (also what a
+    """One follower's docs/metrics.md entry from its run-log columns (also what a
     follower-only process of a spread swarm writes, with no leader in its log)."""
     fmin, fmax = _rotor_extremes(cols)
     return {

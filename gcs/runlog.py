@@ -17,7 +17,7 @@ yaw_rad
 target_x_m ...       what the vehicle should be at: the reference (leader) or its slot
 target_z_m           p_leader + d_i (follower)
 target_roll_rad ...  attitude reference (leader: the reference; follower: eq. (21) output)
-error_m              leader: |p - p_ref|; follower: |p_i - (p_leader + d_i)| (DESIGN.md 7)
+error_m              leader: |p - p_ref|; follower: |p_i - (p_leader + d_i)| (docs/metrics.md)
 attitude_error_rad   leader: |euler - euler_ref|; follower: |euler_i - euler_leader|
 omega1..4_rad_s      rotor speeds at the step, rad/s (1 front, 2 right, 3 back, 4 left)
 omega_min_rad_s      lowest / highest rotor speed seen since the previous row (includes the
@@ -34,9 +34,10 @@ from __future__ import annotations
 
 import csv
 import math
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Iterable, Mapping
+from typing import IO
 
 import numpy as np
 
@@ -78,7 +79,7 @@ class RunLogWriter:
             self._file.flush()
             self._file.close()
 
-    def __enter__(self) -> "RunLogWriter":
+    def __enter__(self) -> RunLogWriter:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -18,17 +18,34 @@ A starts file lists one table per vehicle::
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
-from gcs.control.formation import Formation, FormationEdge, paper_formation, v_formation
-from gcs.control.references import (FigureEightReference, HoverReference, LineReference, Reference,
-                                    SpiralReference, WaypointReference)
+from gcs.control.envelope import reference_problem
+from gcs.control.formation import Formation, FormationEdge, formation_from_slots, paper_formation, v_formation
+from gcs.control.references import (
+    FigureEightReference,
+    HoverReference,
+    LineReference,
+    Reference,
+    SpiralReference,
+    WaypointReference,
+)
+from gcs.control.separation import default_d_safe_m
+from gcs.control.shapes import FormationShape, shaped_formation
+from gcs.faults import NO_FAULTS, FaultPlan
 from sitl.ports import MAX_SYSID
+from sitl.scenario_checks import check_slot_separation, check_slots, check_start_position
+from sitl.scenario_faults import parse_faults
+from vehicles.params import PAPER_QUAD, QuadParams
+
+DEFAULT_D_SAFE_M = default_d_safe_m(PAPER_QUAD.arm_m)  # 0.9 m: four arm lengths
 
 __all__ = [
     "VehicleStart",
@@ -41,6 +58,11 @@ __all__ = [
     "builtin_scenario",
     "load_scenario",
     "resolve_scenario",
+    "check_reference_flyable",
+    "check_slot_separation",
+    "check_start_position",
+    "read_toml",
+    "DEFAULT_D_SAFE_M",
 ]
 
 
@@ -62,8 +84,7 @@ class VehicleStart:
             raise ValueError(f"p_enu_m must be 3 numbers, got {self.p_enu_m!r}") from None
         if len(p) != 3 or not all(math.isfinite(v) for v in p):
             raise ValueError(f"p_enu_m must be 3 finite numbers, got {self.p_enu_m!r}")
-        if p[2] < 0.0:
-            raise ValueError(f"vehicle {self.sysid} starts below the ground: z = {p[2]} m < 0")
+        check_start_position(self.sysid, (p[0], p[1], p[2]))
         if not isinstance(self.yaw_rad, (int, float)) or not math.isfinite(self.yaw_rad):
             raise ValueError(f"yaw_rad must be a finite number, got {self.yaw_rad!r}")
         object.__setattr__(self, "p_enu_m", p)
@@ -71,10 +92,12 @@ class VehicleStart:
 
 
 class ScenarioName(enum.Enum):
-    """The built-in scenarios: the paper's Example One (line) and Example Two (spiral)."""
+    """The built-in scenarios: the paper's Example One (line) and Example Two (spiral), and
+    ``swap``: two followers start in each other's slots, so their straight paths cross."""
 
     LINE = "line"
     SPIRAL = "spiral"
+    SWAP = "swap"
 
 
 _STARTS: Mapping[ScenarioName, tuple[VehicleStart, ...]] = {
@@ -88,7 +111,13 @@ _STARTS: Mapping[ScenarioName, tuple[VehicleStart, ...]] = {
         VehicleStart(2, (3.0, 0.0, 0.0)),
         VehicleStart(3, (4.5, 0.0, 0.0)),
     ),
+    ScenarioName.SWAP: (  # in the air, each follower in the other's slot (_SWAP_SLOTS), head-on
+        VehicleStart(1, (0.0, 0.0, 2.0)),
+        VehicleStart(2, (-3.0, 4.0, 2.0)),
+        VehicleStart(3, (3.0, 4.0, 2.0)),
+    ),
 }
+_SWAP_SLOTS = {2: (3.0, 4.0, 0.0), 3: (-3.0, 4.0, 0.0)}  # relative to the leader hovering at (0, 0, 2)
 
 
 def scenario_starts(name: ScenarioName) -> tuple[VehicleStart, ...]:
@@ -114,7 +143,7 @@ def grid_starts(n_vehicles: int, spacing_m: float) -> tuple[VehicleStart, ...]:
 
 _VEHICLE_KEYS = frozenset({"sysid", "position", "yaw_deg"})
 # A starts file may be a whole scenario file (see load_scenario); `sitl` reads only the starts.
-_SCENARIO_KEYS = frozenset({"vehicle", "name", "duration_s", "reference", "edge"})
+_SCENARIO_KEYS = frozenset({"vehicle", "name", "duration_s", "reference", "edge", "d_safe_m", "fault"})
 
 
 def _start_from_table(table: Any, where: str) -> VehicleStart:
@@ -149,14 +178,31 @@ def load_starts_toml(path: str | Path) -> tuple[VehicleStart, ...]:
     duplicate system ids) is a ``ValueError`` that names the file and the vehicle.
     """
     path = Path(path)
+    return _starts_of(read_toml(path), path)
+
+
+def read_toml(path: Path) -> dict[str, Any]:
+    """A scenario or starts file's TOML document; ValueError naming the file when it cannot be
+    read, is not UTF-8 text (a binary file, say) or is not TOML."""
     try:
-        text = path.read_text(encoding="utf-8")
+        raw = path.read_bytes()
     except OSError as exc:
         raise ValueError(f"cannot read starts file {str(path)!r}: {exc.strerror or exc}") from None
     try:
-        doc = tomllib.loads(text)
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not a text file (not UTF-8: byte 0x{raw[exc.start]:02x} at offset "
+                         f"{exc.start}); a scenario is a TOML text file") from None
+    if "\x00" in text:
+        raise ValueError(f"{path}: not a text file (a NUL byte at offset {text.index(chr(0))}); "
+                         f"a scenario is a TOML text file")
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{path}: not valid TOML: {exc}") from None
+
+
+def _starts_of(doc: dict[str, Any], path: Path) -> tuple[VehicleStart, ...]:
     unknown = sorted(set(doc) - _SCENARIO_KEYS)
     if unknown:
         raise ValueError(f"{path}: unknown top-level key(s) {unknown}; allowed: {sorted(_SCENARIO_KEYS)}")
@@ -207,17 +253,22 @@ _EDGE_KEYS = frozenset({"follower", "neighbour", "offset"})
 @dataclass(frozen=True)
 class Scenario:
     """Everything one formation flight needs, as data: where the vehicles start, what the
-    leader tracks, and the followers' offsets (``p_i = p_j + d_ij``, ERRATA.md)."""
+    leader tracks, and the followers' offsets (``p_i = p_j + d_ij``, docs/paper.md)."""
 
     name: str
     reference: Reference
     formation: Formation
     starts: tuple[VehicleStart, ...]
     duration_s: float = 30.0
+    d_safe_m: float = DEFAULT_D_SAFE_M  # the followers' minimum separation; slots must keep it too
+    faults: FaultPlan = NO_FAULTS  # the [[fault]] tables (sitl.scenario_faults)
 
     def __post_init__(self) -> None:
         if not isinstance(self.reference, Reference):
             raise ValueError(f"scenario {self.name!r}: reference must be a Reference")
+        if isinstance(self.d_safe_m, bool) or not isinstance(self.d_safe_m, (int, float)) \
+                or not (math.isfinite(self.d_safe_m) and self.d_safe_m > 0.0):
+            raise ValueError(f"scenario {self.name!r}: d_safe_m must be a number > 0, got {self.d_safe_m!r}")
         if not (isinstance(self.duration_s, (int, float)) and math.isfinite(self.duration_s)
                 and self.duration_s > 0.0):
             raise ValueError(f"scenario {self.name!r}: duration_s must be > 0, got {self.duration_s!r}")
@@ -228,6 +279,10 @@ class Scenario:
             raise ValueError(f"scenario {self.name!r}: starts {ids} and formation agents "
                              f"{sorted(self.formation.agents)} differ")
         object.__setattr__(self, "starts", tuple(sorted(self.starts, key=lambda s: s.sysid)))
+        check_slots(self.formation, self.reference, float(self.duration_s))
+        check_slot_separation(self.formation, float(self.d_safe_m))
+        if not isinstance(self.faults, FaultPlan):
+            raise ValueError(f"scenario {self.name!r}: faults must be a FaultPlan")
 
     @property
     def leader(self) -> int:
@@ -236,17 +291,24 @@ class Scenario:
     def start_of(self, sysid: int) -> VehicleStart:
         return next(s for s in self.starts if s.sysid == sysid)
 
-    def with_followers(self, n_followers: int, spacing_m: float = 2.0, cross_links: bool = False) -> "Scenario":
-        """The same reference with ``n_followers`` followers in a V (:func:`v_formation`):
-        each follower keeps its offset from the follower ahead of it on its arm (follower-
-        follower edges), starting on the ground behind the leader on a grid ``spacing_m`` apart.
+    def with_followers(self, n_followers: int, spacing_m: float = 2.0, cross_links: bool = False,
+                       shape: FormationShape = FormationShape.V) -> Scenario:
+        """The same reference with ``n_followers`` followers in ``shape``
+        (:func:`gcs.control.shapes.shaped_formation`: a V, a grid or a ring whose graph is at
+        most about sqrt(N) edges deep), starting on the ground behind the leader on a grid
+        ``spacing_m`` apart. In the V each follower keeps its offset from a follower ahead of it
+        on its arm (follower-follower edges).
 
-        ``cross_links`` adds mutual edges between the two followers of each rank. Measured
-        (spiral, 60 s, P2): without them every follower forms within 30 s; with them the far
-        followers keep oscillating (errors 0.1-0.25 m at 60 s): each edge adds one sample of
+        ``cross_links`` (V only) adds mutual edges between the two followers of each rank.
+        Measured (spiral, 60 s, P2): without them every follower forms within 30 s; with them the
+        far followers keep oscillating (errors 0.1-0.25 m at 60 s): each edge adds one sample of
         delay to a loop that now closes on itself, and the attitude loop's lag does the rest.
         """
-        formation = v_formation(n_followers, spacing_m=spacing_m, cross_links=cross_links, leader=self.leader)
+        shape = FormationShape(shape)
+        if cross_links and shape is FormationShape.V:
+            formation = v_formation(n_followers, spacing_m=spacing_m, cross_links=True, leader=self.leader)
+        else:
+            formation = shaped_formation(shape, n_followers, spacing_m=spacing_m, leader=self.leader)
         lead = self.start_of(self.leader)
         cols = math.ceil(math.sqrt(n_followers))
         starts = [lead]
@@ -254,15 +316,20 @@ class Scenario:
             row, col = divmod(k, cols)
             starts.append(VehicleStart(sysid, (lead.p_enu_m[0] + (col - (cols - 1) / 2) * spacing_m,
                                                lead.p_enu_m[1] - (row + 1) * spacing_m, 0.0)))
-        return Scenario(f"{self.name}-{n_followers}f", self.reference, formation, tuple(starts),
-                        self.duration_s)
+        suffix = "" if shape is FormationShape.V else f"-{shape.value}"
+        return Scenario(f"{self.name}-{n_followers}f{suffix}", self.reference, formation, tuple(starts),
+                        self.duration_s, self.d_safe_m)  # (faults name the old agents: dropped)
 
 
 def builtin_scenario(name: ScenarioName | str) -> Scenario:
-    """The paper's Example One (``line``, eq. (27)) and Example Two (``spiral``, eq. (28))."""
+    """The paper's Example One (``line``, eq. (27)) and Example Two (``spiral``, eq. (28)); ``swap``."""
     which = ScenarioName(name)
+    if which is ScenarioName.SWAP:
+        return Scenario(which.value, HoverReference((0.0, 0.0, 2.0)),
+                        formation_from_slots(_SWAP_SLOTS, [(2, 1), (3, 1)]), scenario_starts(which), 20.0)
     ref: Reference = LineReference() if which is ScenarioName.LINE else SpiralReference()
-    return Scenario(which.value, ref, paper_formation(), scenario_starts(which), 30.0 if which is ScenarioName.LINE else 40.0)
+    duration_s = 30.0 if which is ScenarioName.LINE else 40.0
+    return Scenario(which.value, ref, paper_formation(), scenario_starts(which), duration_s)
 
 
 def _reference_from_table(table: Any, where: str) -> Reference:
@@ -273,7 +340,7 @@ def _reference_from_table(table: Any, where: str) -> Reference:
     if cls is None:
         raise ValueError(f"{where}: unknown reference kind {kind!r}; expected one of {sorted(_REFERENCE_KINDS)}")
     fields = {k: v for k, v in table.items() if k != "kind"}
-    allowed = set(cls.__dataclass_fields__)
+    allowed = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(fields) - allowed)
     if unknown:
         raise ValueError(f"{where}: reference {kind!r} has no field(s) {unknown}; allowed: {sorted(allowed)}")
@@ -301,7 +368,7 @@ def _edges_from_tables(tables: Any, where: str) -> tuple[FormationEdge, ...]:
     return tuple(edges)
 
 
-def load_scenario(path: str | Path) -> Scenario:
+def load_scenario(path: str | Path, params: QuadParams = PAPER_QUAD) -> Scenario:
     """A whole scenario from TOML: [[vehicle]] starts (as for ``mavswarm sitl``) plus::
 
         name = "my-swarm"          # optional (default: the file name)
@@ -313,12 +380,14 @@ def load_scenario(path: str | Path) -> Scenario:
         follower = 2               # follower i keeps p_i = p_j + offset
         neighbour = 1              # j (1 = the leader)
         offset = [2.0, 0.0, 2.0]   # d_ij, m, ENU
+        d_safe_m = 0.9             # optional, top level: the minimum separation (default 4 arm lengths)
 
-    Every problem is a ValueError naming the file and the entry.
+    Every problem is a ValueError naming the file and the entry (slots closer than d_safe too);
+    so is a reference the leader's vehicle (``params``) cannot follow (:func:`check_reference_flyable`).
     """
     path = Path(path)
-    starts = load_starts_toml(path)
-    doc = tomllib.loads(path.read_text(encoding="utf-8"))
+    doc = read_toml(path)
+    starts = _starts_of(doc, path)
     where = str(path)
     if "reference" not in doc:
         raise ValueError(f"{where}: a scenario needs a [reference] table")
@@ -330,12 +399,28 @@ def load_scenario(path: str | Path) -> Scenario:
         raise ValueError(f"{where}: {exc}") from None
     name = doc.get("name", path.stem)
     duration = doc.get("duration_s", 30.0)
+    d_safe = doc.get("d_safe_m", DEFAULT_D_SAFE_M)
     if not isinstance(name, str) or isinstance(duration, bool) or not isinstance(duration, (int, float)):
         raise ValueError(f"{where}: name must be a string and duration_s a number")
     try:
-        return Scenario(name, reference, formation, starts, float(duration))
+        faults = parse_faults(doc.get("fault"), formation.agents, float(duration))
+        scenario = Scenario(name, reference, formation, starts, float(duration), d_safe, faults)
     except ValueError as exc:
         raise ValueError(f"{where}: {exc}") from None
+    check_reference_flyable(scenario, where, params)
+    return scenario
+
+
+def check_reference_flyable(scenario: Scenario, where: str, params: QuadParams = PAPER_QUAD) -> None:
+    """Refuse a reference the leader's vehicle cannot follow from its start (too fast, too
+    much acceleration for the rotor and tilt limits; :mod:`gcs.control.envelope`): a
+    ValueError naming ``where`` and the [reference] entry, before anything flies."""
+    problem = reference_problem(scenario.reference, scenario.start_of(scenario.leader).p_enu_m,
+                                scenario.duration_s, params)
+    if problem is not None:
+        kind = next((k for k, cls in _REFERENCE_KINDS.items() if type(scenario.reference) is cls),
+                    type(scenario.reference).__name__)
+        raise ValueError(f"{where}: [reference] {kind!r} cannot be followed: it {problem}")
 
 
 def resolve_scenario(name_or_path: str) -> Scenario:

@@ -5,7 +5,9 @@
   (SIGTERM, then SIGKILL after a grace period), as a context manager, so a failing test
   still stops it. stdout/stderr go to files (shown by :meth:`VehicleProc.logs`).
 - :func:`connect`: a pymavlink client (``udpout``) that the vehicle learns as a peer from
-  its first datagram, with a GCS identity (sysid 255).
+  its first datagram, with a GCS identity (sysid 255); ``signing=`` a key signs everything it
+  sends and accepts only validly signed frames (pymavlink's own verifier).
+- :func:`key_file`: a signing passphrase file (mode 0600) and its key, for ``--signing-key``.
 - :func:`drain`: drop what a client left unread (a full socket buffer drops new datagrams,
   such as the COMMAND_ACK a test is about to wait for).
 - :func:`wait_msg`: poll for a message with a deadline (never a sleep as readiness), sending
@@ -27,18 +29,44 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Any
 
 os.environ["MAVLINK20"] = "1"
-from pymavlink import mavutil  # noqa: E402
-from pymavlink.dialects.v20 import common as mav  # noqa: E402
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mav
 
-__all__ = ["REPO", "free_udp_port", "VehicleProc", "connect", "drain", "wait_msg", "send_heartbeat", "mav"]
+__all__ = ["REPO", "free_udp_port", "VehicleProc", "connect", "drain", "wait_msg", "send_heartbeat", "mav",
+           "key_file", "PASSPHRASE", "udp_drops"]
 
 REPO = Path(__file__).resolve().parents[1]
 READY_TIMEOUT_S = 60.0  # generous: the machine is shared
 GCS_SYSID, GCS_COMPID = 255, 190
+PASSPHRASE = "test-swarm-passphrase-0123456789"
+
+
+def key_file(directory: Path, passphrase: str = PASSPHRASE) -> tuple[Path, bytes]:
+    """A ``--signing-key`` file (mode 0600) in ``directory``, and the 32-byte key it stands for."""
+    from vehicles.mavlink_signing import key_from_passphrase
+
+    path = Path(directory) / "signing.key"
+    path.write_text(passphrase + "\n")
+    path.chmod(0o600)
+    return path, key_from_passphrase(passphrase)
+
+
+def udp_drops(port: int) -> int:
+    """Datagrams the kernel dropped (receive buffer full) on the IPv4 UDP sockets bound to
+    ``port``, from /proc/net/udp: what a flood test sent but the vehicle never saw."""
+    total = 0
+    with open("/proc/net/udp") as f:
+        next(f)
+        for line in f:
+            fields = line.split()
+            if int(fields[1].rsplit(":", 1)[1], 16) == port:
+                total += int(fields[-1])
+    return total
 
 
 def free_udp_port() -> int:
@@ -52,10 +80,12 @@ def send_heartbeat(conn) -> None:
     conn.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE)
 
 
-def connect(port: int, host: str = "127.0.0.1"):
+def connect(port: int, host: str = "127.0.0.1", signing: bytes | None = None, compid: int = GCS_COMPID):
     """A pymavlink connection that sends to the vehicle (it answers to our source address)."""
     conn = mavutil.mavlink_connection(f"udpout:{host}:{port}", source_system=GCS_SYSID,
-                                      source_component=GCS_COMPID, dialect="common")
+                                      source_component=compid, dialect="common")
+    if signing is not None:
+        conn.setup_signing(signing, sign_outgoing=True, allow_unsigned_callback=None)
     send_heartbeat(conn)
     return conn
 
@@ -72,7 +102,7 @@ def drain(conn) -> int:
 
 
 def wait_msg(conn, types: str | Sequence[str], timeout_s: float = 20.0,
-             cond: Callable[[object], bool] | None = None, keepalive: bool = True):
+             cond: Callable[[Any], bool] | None = None, keepalive: bool = True):
     """The first message of ``types`` for which ``cond`` holds; AssertionError after ``timeout_s``."""
     deadline = time.monotonic() + timeout_s
     next_hb = 0.0
@@ -90,14 +120,32 @@ def wait_msg(conn, types: str | Sequence[str], timeout_s: float = 20.0,
 
 
 class VehicleProc:
-    """One ``mavswarm vehicle`` subprocess; ``with`` starts it and always stops it."""
+    """One ``mavswarm vehicle`` subprocess; ``with`` starts it and always stops it.
+
+    ``neighbours`` > 0: the vehicle runs inside a ``mavswarm vehicle-host`` together with that
+    many other vehicles (system ids after ``sysid``, ports of their own), so a test can check
+    that a vehicle of a host behaves as a vehicle alone (``--x/--y/--z/--yaw-deg`` in ``extra``
+    become its start; the other flags go to the host)."""
 
     def __init__(self, sysid: int = 1, *, port: int | None = None, speedup: float = 4.0,
-                 extra: Sequence[str] = (), log_level: str = "INFO") -> None:
+                 extra: Sequence[str] = (), log_level: str = "INFO", neighbours: int = 0) -> None:
         self.sysid = sysid
         self.port = port or free_udp_port()
-        self.args = [sys.executable, "-m", "mavswarm", "vehicle", "--sysid", str(sysid), "--port", str(self.port),
-                     "--speedup", str(speedup), "--log-level", log_level, *extra]
+        if neighbours:
+            start = {"--x": "0", "--y": "0", "--z": "0", "--yaw-deg": "0"}
+            rest, it = [], iter(extra)
+            for flag in it:
+                if flag in start:
+                    start[flag] = next(it)
+                else:
+                    rest.append(flag)
+            specs = [f"{sysid},{self.port},{start['--x']},{start['--y']},{start['--z']},{start['--yaw-deg']}"]
+            specs += [f"{sysid + k},{free_udp_port()},{2.0 * k},-5,0,0" for k in range(1, neighbours + 1)]
+            self.args = [sys.executable, "-m", "mavswarm", "vehicle-host", *[f"--vehicle={v}" for v in specs],
+                         "--speedup", str(speedup), "--log-level", log_level, *rest]
+        else:
+            self.args = [sys.executable, "-m", "mavswarm", "vehicle", "--sysid", str(sysid), "--port",
+                         str(self.port), "--speedup", str(speedup), "--log-level", log_level, *extra]
         self.proc: subprocess.Popen | None = None
         self._dir = tempfile.TemporaryDirectory(prefix=f"vehicle{sysid}-")
         self.stdout_path = Path(self._dir.name) / "stdout"
@@ -108,7 +156,7 @@ class VehicleProc:
         assert self.proc is not None
         return self.proc.pid
 
-    def start(self) -> "VehicleProc":
+    def start(self) -> VehicleProc:
         with open(self.stdout_path, "wb") as out, open(self.stderr_path, "wb") as err:
             self.proc = subprocess.Popen(self.args, cwd=REPO, stdout=out, stderr=err, stdin=subprocess.DEVNULL)
         return self
@@ -139,7 +187,7 @@ class VehicleProc:
     def logs(self) -> str:
         return "".join(p.read_text(errors="replace") for p in (self.stdout_path, self.stderr_path) if p.exists())
 
-    def __enter__(self) -> "VehicleProc":
+    def __enter__(self) -> VehicleProc:
         return self.start()
 
     def __exit__(self, *exc) -> None:

@@ -1,6 +1,6 @@
 """The follower's lower-layer attitude MPC (the paper's Problem P4), run onboard each vehicle.
 
-Model (eq. (22)-(23), ERRATA item 3). State ``x = [euler (3), euler rates (3)]``, input the
+Model (eq. (22)-(23), docs/paper.md, item 3). State ``x = [euler (3), euler rates (3)]``, input the
 body torques ``tau`` (3) per stage; explicit Euler with the sample ``Tbar``::
 
     x+ = [[I, Tbar I], [0, Abar22]] x + [[0], [Tbar B]] tau,     B = diag(1/Ix, 1/Iy, 1/Iz)
@@ -67,21 +67,24 @@ from __future__ import annotations
 import enum
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
-import osqp
-import scipy.sparse as sp
 
-from vehicles.dynamics import mixer_matrix, rotor_speeds_from_wrench
+from vehicles.attitude_condense import Condenser
+from vehicles.dynamics import mixer_matrix
 from vehicles.params import QuadParams
+from vehicles.qp_backends import QpBackend, QpSettings, QpStatus, make_dense_solver
+from vehicles.timebase import DT_S
 
 __all__ = ["AttitudeMpcConfig", "AttitudeMpcStatus", "AttitudeMpcFallback", "AttitudeMpcResult",
            "AttitudeMpc", "PHYSICS_QUANTUM_S"]
 
 log = logging.getLogger(__name__)
 
-PHYSICS_QUANTUM_S = 0.004
+PHYSICS_QUANTUM_S = DT_S
 """The MPC sample must be a whole number of these (250 Hz physics steps)."""
 
 Vec3 = tuple[float, float, float]
@@ -106,9 +109,10 @@ class AttitudeMpcConfig:
     q_rate: Vec3 = (0.01, 0.01, 0.05)  # not in the paper: weight on predicted Euler rates
     thrust_headroom: float = 0.03  # fraction of the Omega^2 range kept free for torques
     schedule_tol: float = 1e-4  # re-factor only when an Abar22 entry moves by more than this
-    eps_abs: float = 1e-4
+    eps_abs: float = 1e-4  # osqp's tolerances (daqp solves to its own 1e-6 primal tolerance)
     eps_rel: float = 1e-4
     max_iter: int = 500
+    backend: QpBackend = QpBackend.DAQP  # daqp: the condensed QP (torques only); osqp: the sparse one
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.sample_s) and self.sample_s > 0.0):
@@ -132,9 +136,11 @@ class AttitudeMpcConfig:
             raise ValueError("AttitudeMpcConfig: eps_abs must be > 0 and eps_rel >= 0")
         if not (isinstance(self.max_iter, int) and self.max_iter >= 1):
             raise ValueError(f"AttitudeMpcConfig.max_iter must be an int >= 1, got {self.max_iter!r}")
+        if not isinstance(self.backend, QpBackend):
+            raise ValueError(f"AttitudeMpcConfig.backend must be a QpBackend, got {self.backend!r}")
 
     @classmethod
-    def paper(cls) -> "AttitudeMpcConfig":
+    def paper(cls) -> AttitudeMpcConfig:
         """Example One's settings: Tbar = 0.1 s, Nbar = 3, Q = P = I3, R = I (no rate weight)."""
         return cls(sample_s=0.1, horizon=3, q_angle=(1.0, 1.0, 1.0), p_angle=(1.0, 1.0, 1.0),
                    r_torque=(1.0, 1.0, 1.0), q_rate=(0.0, 0.0, 0.0), schedule_tol=0.0)
@@ -160,20 +166,24 @@ class AttitudeMpcFallback(str, enum.Enum):
     ZERO_TORQUE = "zero-torque"  # no usable plan left: level torque, thrust F_r
 
 
-@dataclass(frozen=True, slots=True)
-class AttitudeMpcResult:
+class AttitudeMpcResult(NamedTuple):
+    """One P4 solve (a named tuple: it is made on every sample, a frozen dataclass costs
+    several microseconds to build)."""
+
     tau_flu_nm: np.ndarray  # torques to apply now (body FLU)
     omega_cmd_rad_s: np.ndarray  # the 4 rotor speeds producing (thrust_n, tau), within limits
     thrust_n: float  # F_r after the headroom clip
     status: AttitudeMpcStatus
     fallback: AttitudeMpcFallback | None
-    solve_time_s: float  # osqp's own run_time (setup excluded)
+    solve_time_s: float  # the whole solve call by the MPC's timer; without one, the QP back-end's own time
     iterations: int
     thrust_clipped: bool = False  # F_r was moved into the range that leaves torque authority
+    qp_time_s: float = math.nan  # the QP back-end's own solve time (setup excluded)
 
 
-_OK = {int(osqp.SolverStatus.OSQP_SOLVED): AttitudeMpcStatus.SOLVED,
-       int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE): AttitudeMpcStatus.INACCURATE}
+_OK = {1: AttitudeMpcStatus.SOLVED, 2: AttitudeMpcStatus.INACCURATE}  # osqp's OSQP_SOLVED(_INACCURATE)
+_Schedule = tuple[float, float, float, float, float, float]  # the off-diagonal entries of Abar22
+_QP_OK = {QpStatus.SOLVED: AttitudeMpcStatus.SOLVED, QpStatus.SOLVED_INACCURATE: AttitudeMpcStatus.INACCURATE}
 _OFFDIAG = ((0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1))  # scheduled entries of Abar22
 
 
@@ -194,9 +204,13 @@ class AttitudeMpc:
 
     _CHECK_EVERY = 5  # osqp termination check period (its default 25 wastes iterations here)
 
-    def __init__(self, params: QuadParams, config: AttitudeMpcConfig = AttitudeMpcConfig()) -> None:
+    def __init__(self, params: QuadParams, config: AttitudeMpcConfig = AttitudeMpcConfig(), *,
+                 timer: Callable[[], float] | None = None) -> None:
+        """``timer`` (e.g. ``time.perf_counter``) times each whole solve call for the result's
+        ``solve_time_s``; without one that is the QP back-end's own time."""
         self.params = params
         self.config = config
+        self._timer = timer
         n, t = config.horizon, config.sample_s
         self._n = n
         nxs = 6 * n  # z = [x_1 .. x_N (6 each), tau_0 .. tau_N-1 (3 each)]
@@ -216,14 +230,15 @@ class AttitudeMpc:
         self._q = np.zeros(9 * n)
         self._q_angles = self._q[:nxs].reshape(n, 6)[:, :3]  # a view: written in place
         self._q_weight = -diag[:nxs].reshape(n, 6)[:, :3].copy()
-        nz = np.flatnonzero(diag)
-        p_mat = sp.csc_matrix((diag[nz], (nz, nz)), shape=(9 * n, 9 * n))
 
         # Constraints: dynamics (6N equalities), then the rotor limits (4N rows).
         minv = np.linalg.inv(mixer_matrix(params))
         lo2, hi2 = params.omega_min_rad_s**2, params.omega_max_rad_s**2
         span = hi2 - lo2
         self._m0 = np.tile(minv[:, 0] / span, n)  # Omega^2 / span per newton of thrust
+        self._m0_stage, self._minv_tau = minv[:, 0].copy(), minv[:, 1:].copy()  # Omega^2 = M^-1 [F, tau]
+        self._mixer_rows = tuple(zip(self._m0_stage.tolist(), map(tuple, self._minv_tau.tolist())))
+        self._lo2, self._hi2 = lo2, hi2
         self._lo2s, self._hi2s = lo2 / span, hi2 / span
         room = config.thrust_headroom * span
         self._f_lo = 4.0 * params.b_thrust * (lo2 + room)
@@ -242,6 +257,28 @@ class AttitudeMpc:
                     dense[r + 3 + i, c + 3 + j] = 1.0  # sentinel: keeps the entry in the pattern
             dense[r + 3:r + 6, cu:cu + 3] = -bd
             dense[nxs + 4 * h:nxs + 4 * h + 4, cu:cu + 3] = minv[:, 1:] / span
+        self._l = np.zeros(10 * n)
+        self._u = np.zeros(10 * n)
+        self._l_rot, self._u_rot = self._l[nxs:], self._u[nxs:]  # views
+        self._thrust = math.nan
+        self._sched = (0.0,) * 6  # the scheduled entries now in the solver
+
+        self._plan: np.ndarray | None = None  # last solved torque plan, (N, 3)
+        self._plan_age = 0
+        if config.backend is QpBackend.DAQP:
+            self._setup_condensed(diag, dense[nxs:, nxs:], bd)
+            return
+        self._setup_sparse(diag, dense)
+
+    def _setup_sparse(self, diag: np.ndarray, dense: np.ndarray) -> None:
+        """The sparse QP over [x_1..x_N, tau] for osqp (imported here: the default, daqp, needs neither
+        osqp nor scipy.sparse)."""
+        import osqp
+        import scipy.sparse as sp
+
+        n, config = self._n, self.config
+        nz = np.flatnonzero(diag)
+        p_mat = sp.csc_matrix((diag[nz], (nz, nz)), shape=(9 * n, 9 * n))
         a_mat = sp.csc_matrix(dense)
         a_mat.sort_indices()
         pos = {}
@@ -252,19 +289,31 @@ class AttitudeMpc:
                                  for h in range(1, n)], dtype=np.int64).reshape(-1, 6)
         self._ax = a_mat.data.copy()
         self._ax[self._ax_idx] = 0.0
-        self._l = np.zeros(10 * n)
-        self._u = np.zeros(10 * n)
-        self._l_rot, self._u_rot = self._l[nxs:], self._u[nxs:]  # views
-        self._thrust = math.nan
-        self._sched = (0.0,) * 6  # the scheduled entries now in the solver
-
         self._solver = osqp.OSQP()
         self._solver.setup(p_mat, self._q, a_mat, self._l, self._u, eps_abs=config.eps_abs,
                            eps_rel=config.eps_rel, max_iter=config.max_iter, warm_starting=True,
                            polishing=False, check_termination=self._CHECK_EVERY, verbose=False)
         self._solver.update(Ax=self._ax)
-        self._plan: np.ndarray | None = None  # last solved torque plan, (N, 3)
-        self._plan_age = 0
+
+    # --- the condensed QP (daqp): decision tau_0..tau_N-1 only --------------------------------
+    def _setup_condensed(self, diag: np.ndarray, a_rot: np.ndarray, bd: np.ndarray) -> None:
+        """x_h = Phi_h x_0 + Gamma_h tau; H = Gamma' W Gamma + R, rebuilt when the schedule moves
+        (:mod:`vehicles.attitude_condense`)."""
+        n = self._n
+        bmat = np.zeros((6, 3))
+        bmat[3:] = bd
+        amat = np.eye(6)
+        amat[0:3, 3:6] = self.config.sample_s * np.eye(3)
+        self._condenser = Condenser(amat, bmat, diag[:6 * n], diag[6 * n:], n)
+        self._condenser((0.0,) * 6)
+        self._g_lin = self._condenser.g  # f = G [x0, ref] (a view of the condenser's output)
+        self._bounds_sent = math.nan  # the thrust whose rotor bounds the solver has
+        self._f = np.zeros(3 * n)
+        big = np.full(3 * n, 1e30)
+        self._solver = make_dense_solver(QpBackend.DAQP, self._condenser.h, np.zeros(3 * n), a_rot, -big, big,
+                                         self._l[6 * n:], self._u[6 * n:], QpSettings(max_iter=self.config.max_iter))
+        # The rotor rows' bounds are written straight into the back-end's arrays (solve sends them).
+        self._l_rot, self._u_rot = self._solver.row_lower, self._solver.row_upper
 
     def reset(self) -> None:
         """Forget the warm start and the fallback plan (e.g. on disarm)."""
@@ -273,7 +322,10 @@ class AttitudeMpc:
         self._plan_age = 0
 
     def _cold_start(self) -> None:
-        self._solver.warm_start(x=np.zeros(9 * self._n), y=np.zeros(10 * self._n))
+        if self.config.backend is QpBackend.DAQP:
+            self._solver.cold_start()
+        else:
+            self._solver.warm_start(x=np.zeros(9 * self._n), y=np.zeros(10 * self._n))
 
     def solve(self, euler_rad, rates_rad_s, euler_ref_rad, thrust_ref_n: float,
               omega_net_rad_s: float) -> AttitudeMpcResult:
@@ -283,13 +335,20 @@ class AttitudeMpc:
         and the rotor speeds to hold until the next sample. Raises ValueError on non-finite
         input (and then changes nothing).
         """
-        phi, theta, psi = _floats3("euler_rad", euler_rad)
-        wp, wq, wr = _floats3("rates_rad_s", rates_rad_s)
-        ref_r, ref_p, ref_y = _floats3("euler_ref_rad", euler_ref_rad)
-        f_ref, om = float(thrust_ref_n), float(omega_net_rad_s)
-        if not (math.isfinite(f_ref) and math.isfinite(om)):
-            raise ValueError(f"AttitudeMpc.solve: thrust_ref_n ({thrust_ref_n!r}) and "
-                             f"omega_net_rad_s ({omega_net_rad_s!r}) must be finite")
+        t_start = self._timer() if self._timer is not None else 0.0
+        try:
+            # (an array's tolist() gives Python floats at once: unpacking it makes numpy scalars)
+            phi, theta, psi = euler_rad.tolist() if type(euler_rad) is np.ndarray else euler_rad
+            wp, wq, wr = rates_rad_s.tolist() if type(rates_rad_s) is np.ndarray else rates_rad_s
+            ref_r, ref_p, ref_y = euler_ref_rad.tolist() if type(euler_ref_rad) is np.ndarray else euler_ref_rad
+            phi, theta, psi, wp, wq, wr = float(phi), float(theta), float(psi), float(wp), float(wq), float(wr)
+            ref_r, ref_p, ref_y = float(ref_r), float(ref_p), float(ref_y)
+            f_ref, om = float(thrust_ref_n), float(omega_net_rad_s)
+        except (TypeError, ValueError):
+            self._check_input(euler_rad, rates_rad_s, euler_ref_rad, thrust_ref_n, omega_net_rad_s)
+            raise
+        if not math.isfinite(phi + theta + psi + wp + wq + wr + ref_r + ref_p + ref_y + f_ref + om):
+            self._check_input(euler_rad, rates_rad_s, euler_ref_rad, thrust_ref_n, omega_net_rad_s)
         thrust = min(max(f_ref, self._f_lo), self._f_hi)
         if thrust != self._thrust:
             np.subtract(self._lo2s, self._m0 * thrust, out=self._l_rot)
@@ -297,17 +356,21 @@ class AttitudeMpc:
             self._thrust = thrust
         # Yaw error wrapped to [-pi, pi): move the yaw reference next to the current yaw.
         ref_y = psi + (ref_y - psi + math.pi) % (2.0 * math.pi) - math.pi
-        np.multiply(self._q_weight, (ref_r, ref_p, ref_y), out=self._q_angles)
-
         a, g, t = self._a, self._g, self.config.sample_s
         o = (a[0] * wr + g[0] * om, a[0] * wq, a[1] * wr + g[1] * om, a[1] * wp, a[2] * wq, a[2] * wp)
+        sc, tol = self._sched, self.config.schedule_tol
+        moved = (abs(o[0] - sc[0]) > tol or abs(o[1] - sc[1]) > tol or abs(o[2] - sc[2]) > tol
+                 or abs(o[3] - sc[3]) > tol or abs(o[4] - sc[4]) > tol or abs(o[5] - sc[5]) > tol)
+        if self.config.backend is QpBackend.DAQP:
+            return self._solve_condensed((phi, theta, psi, wp, wq, wr, ref_r, ref_p, ref_y), o, moved, thrust,
+                                         f_ref, t_start)
+        np.multiply(self._q_weight, (ref_r, ref_p, ref_y), out=self._q_angles)
         x1 = (phi + t * wp, theta + t * wq, psi + t * wr,  # Ad x_0: the stage-0 equality
               wp + o[0] * wq + o[1] * wr, wq + o[2] * wp + o[3] * wr, wr + o[4] * wp + o[5] * wq)
         self._l[:6] = x1
         self._u[:6] = x1
         s = self._solver
-        tol = self.config.schedule_tol
-        if max(abs(o[i] - self._sched[i]) for i in range(6)) > tol:
+        if moved:
             self._ax[self._ax_idx] = (-o[0], -o[1], -o[2], -o[3], -o[4], -o[5])
             self._sched = o
             s.update(q=self._q, l=self._l, u=self._u, Ax=self._ax)
@@ -316,11 +379,61 @@ class AttitudeMpc:
         res = s.solve(raise_error=False)
         info = res.info
         status = _OK.get(info.status_val, AttitudeMpcStatus.FAILED)
-        fallback = None
         plan = res.x[self._u0:].reshape(self._n, 3) if status is not AttitudeMpcStatus.FAILED else None
+        return self._finish(plan, status, thrust, f_ref, float(info.run_time), int(info.iter), str(info.status),
+                            t_start)
+
+    @staticmethod
+    def _check_input(euler_rad, rates_rad_s, euler_ref_rad, thrust_ref_n, omega_net_rad_s) -> None:
+        """Raise the ValueError that names the bad argument (no error: all are finite)."""
+        for name, v in (("euler_rad", euler_rad), ("rates_rad_s", rates_rad_s), ("euler_ref_rad", euler_ref_rad)):
+            _floats3(name, v)
+        try:
+            f_ref, om = float(thrust_ref_n), float(omega_net_rad_s)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"AttitudeMpc.solve: thrust_ref_n ({thrust_ref_n!r}) and "
+                             f"omega_net_rad_s ({omega_net_rad_s!r}) must be finite numbers") from exc
+        if not (math.isfinite(f_ref) and math.isfinite(om)):
+            raise ValueError(f"AttitudeMpc.solve: thrust_ref_n ({thrust_ref_n!r}) and "
+                             f"omega_net_rad_s ({omega_net_rad_s!r}) must be finite")
+
+    def _solve_condensed(self, xr: tuple[float, ...], o: _Schedule, moved: bool, thrust: float, f_ref: float,
+                         t_start: float) -> AttitudeMpcResult:
+        solver = self._solver
+        if moved:
+            self._condenser(o)
+            self._sched = o
+            solver.update(h=self._condenser.h)
+        np.matmul(self._g_lin, xr, out=self._f)  # Gamma' W (Phi x0 - ref)
+        if self._bounds_sent != self._thrust:
+            solver.update_rows(self._f)  # the rotor rows' bounds are the back-end's own arrays
+            self._bounds_sent = self._thrust
+        else:
+            solver.update(q=self._f)
+        sol = solver.solve()
+        if sol.status is QpStatus.SOLVED:  # the common case, in short
+            x = sol.x
+            if math.isfinite(x.sum()):
+                self._plan, self._plan_age = x.reshape(self._n, 3), 0  # a fresh array from the solver
+                tau = x[:3].copy()
+                t0, t1, t2 = tau.tolist()
+                lo2, hi2 = self._lo2, self._hi2  # the inverse mixer on floats (as _finish does on arrays)
+                omega = np.array([math.sqrt(min(max(m0 * thrust + (a * t0 + b * t1 + c * t2), lo2), hi2))
+                                  for m0, (a, b, c) in self._mixer_rows])
+                wall = self._timer() - t_start if self._timer is not None else sol.solve_time_s
+                return AttitudeMpcResult(tau, omega, thrust, AttitudeMpcStatus.SOLVED, None, wall, sol.iterations,
+                                         thrust != f_ref, sol.solve_time_s)
+        status = _QP_OK.get(sol.status, AttitudeMpcStatus.FAILED)
+        plan = sol.x.reshape(self._n, 3) if status is not AttitudeMpcStatus.FAILED else None
+        return self._finish(plan, status, thrust, f_ref, sol.solve_time_s, sol.iterations, sol.status.value, t_start)
+
+    def _finish(self, plan: np.ndarray | None, status: AttitudeMpcStatus, thrust: float, f_ref: float,
+                qp_time_s: float, iterations: int, why: str, t_start: float) -> AttitudeMpcResult:
+        """The torques to apply: the plan's first, or a named fallback (the shifted plan, zero torque)."""
+        fallback = None
         if plan is not None and math.isfinite(float(plan.sum())):
-            self._plan, self._plan_age = plan.copy(), 0
-            tau = self._plan[0]
+            self._plan, self._plan_age = plan, 0  # a fresh array from the solver
+            tau = plan[0]
         else:
             status = AttitudeMpcStatus.FAILED
             self._plan_age += 1
@@ -328,8 +441,12 @@ class AttitudeMpc:
                 tau, fallback = self._plan[self._plan_age], AttitudeMpcFallback.SHIFTED_PLAN
             else:
                 tau, fallback = np.zeros(3), AttitudeMpcFallback.ZERO_TORQUE
-            log.debug("P4 failed (osqp: %s); applying %s", info.status, fallback.value)
+            log.debug("P4 failed (%s: %s); applying %s", self.config.backend.value, why, fallback.value)
             self._cold_start()
-        omega, _ = rotor_speeds_from_wrench(thrust, tau, self.params)
-        return AttitudeMpcResult(tau.copy(), omega, thrust, status, fallback, float(info.run_time),
-                                 int(info.iter), thrust != f_ref)
+        # The inverse mixer (vehicles.dynamics.rotor_speeds_from_wrench) in two products: the QP's
+        # rotor rows keep Omega^2 inside the limits up to its tolerance, the clip does the rest.
+        sq = self._m0_stage * thrust + self._minv_tau @ tau
+        omega = np.sqrt(np.minimum(np.maximum(sq, self._lo2), self._hi2))
+        wall = self._timer() - t_start if self._timer is not None else qp_time_s
+        return AttitudeMpcResult(tau.copy(), omega, thrust, status, fallback, wall, iterations, thrust != f_ref,
+                                 qp_time_s)

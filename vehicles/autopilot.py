@@ -40,8 +40,13 @@ when OFFBOARD was entered.
 Failsafes (:class:`Failsafe`): offboard setpoints older than ``offboard_timeout_s`` in OFFBOARD
 -> HOLD where the vehicle is; once a ground station has been heard, silence for longer than
 ``gcs_timeout_s`` while flying -> LAND. A failsafe stays reported until a mode command or
-disarming clears it. STATUSTEXT-worthy events queue for :meth:`Autopilot.drain_events`.
+disarming clears it. Both timers count simulated time less ``deaf_s``, the time the vehicle
+could not hear (its host replaying lost time after a stall, :mod:`vehicles.host`), so a stall
+never turns into a failsafe. When offboard control stops (OFFBOARD left, by command or
+failsafe, or disarmed) ``timed_setpoints`` goes back to 0. STATUSTEXT-worthy events queue for
+:meth:`Autopilot.drain_events`.
 
+The settings and the limits a setpoint must respect live in :mod:`vehicles.autopilot_config`.
 ``Autopilot.config`` may be replaced while running (the parameter protocol does): timeouts,
 takeoff and landing settings, the idle speed and the setpoint tilt limit are read at use; the
 gains, speed limits and P4 settings are built into their controllers once, in the constructor.
@@ -52,17 +57,32 @@ from __future__ import annotations
 import collections
 import logging
 import math
-from dataclasses import dataclass, field, fields
+from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 
 from vehicles import frames
-from vehicles.attitude_mpc import AttitudeMpc, AttitudeMpcConfig, AttitudeMpcResult, AttitudeMpcStatus
+from vehicles.attitude_mpc import AttitudeMpc, AttitudeMpcResult, AttitudeMpcStatus
+from vehicles.autopilot_config import AutopilotConfig, setpoint_problem
+from vehicles.commands import (
+    Arm,
+    AttitudeSetpoint,
+    Command,
+    CommandResult,
+    Failsafe,
+    FlightMode,
+    Land,
+    LandedState,
+    Reply,
+    RotorSetpoint,
+    SetMode,
+    Severity,
+    Takeoff,
+)
 from vehicles.dynamics import KinematicView, gyro_omega
 from vehicles.params import QuadParams
-from vehicles.commands import (Arm, AttitudeSetpoint, Command, CommandResult, Failsafe, FlightMode, Land,
-                               LandedState, Reply, RotorSetpoint, SetMode, Severity, Takeoff)
-from vehicles.position_control import PositionController, PositionGains
+from vehicles.position_control import PositionController
 
 __all__ = [
     "FlightMode", "LandedState", "Failsafe", "CommandResult", "Reply", "Severity",
@@ -73,86 +93,30 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 
-@dataclass(frozen=True, slots=True)
-class AutopilotConfig:
-    """Timeouts, speeds and gains (SI). Flat numbers, so they can be MAVLink parameters.
-
-    Default gains are tuned for the paper's quad (Table 1) with the default P4 (25 Hz, whose
-    10 deg attitude step takes ~0.5 s to 90 %: the horizontal loop must stay well below it,
-    and ``kd_xy`` feeds back the acceleration the present attitude produces, which damps that
-    lag). Measured on both plants: a 2 m horizontal step settles to 5 cm in 2.7 s with 2 cm
-    overshoot; the 2 m takeoff in 2.8-2.9 s with < 5 mm overshoot, its climb bounded by
-    U_tr's small upward margin (0.8 m/s^2, ERRATA.md item 7).
-    """
-
-    offboard_timeout_s: float = 0.5
-    gcs_timeout_s: float = 3.0
-    takeoff_altitude_m: float = 2.0
-    max_takeoff_altitude_m: float = 100.0
-    takeoff_done_tolerance_m: float = 0.1  # switch TAKEOFF -> HOLD this close to the target
-    land_speed_m_s: float = 0.7
-    land_disarm_delay_s: float = 1.0
-    idle_omega_rad_s: float = 100.0  # armed on the ground; 0 keeps the rotors still
-    max_speed_xy_m_s: float = 3.0
-    max_speed_up_m_s: float = 1.5
-    max_speed_down_m_s: float = 1.0
-    kp_xy: float = 0.9
-    kp_z: float = 1.5
-    kv_xy: float = 4.5
-    kv_z: float = 4.5
-    kd_xy: float = 1.0
-    kd_z: float = 0.0
-    max_tilt_rad: float = math.radians(45.0)  # attitude setpoints beyond this are refused
-    timed_setpoints: int = 0  # 1: a setpoint stamped ahead waits for its stamp; 2: and lockstep (COM_OF_TIMED)
-    attitude_mpc: AttitudeMpcConfig = field(default_factory=AttitudeMpcConfig)
-
-    def __post_init__(self) -> None:
-        for f in fields(self):
-            if f.name == "attitude_mpc":
-                continue
-            v = getattr(self, f.name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0.0:
-                raise ValueError(f"AutopilotConfig.{f.name} must be a finite number >= 0, got {v!r}")
-        for name in ("offboard_timeout_s", "gcs_timeout_s", "takeoff_altitude_m", "land_speed_m_s",
-                     "takeoff_done_tolerance_m"):
-            if getattr(self, name) <= 0.0:
-                raise ValueError(f"AutopilotConfig.{name} must be > 0, got {getattr(self, name)!r}")
-        if self.takeoff_altitude_m > self.max_takeoff_altitude_m:
-            raise ValueError("AutopilotConfig.takeoff_altitude_m exceeds max_takeoff_altitude_m")
-        if self.land_speed_m_s > self.max_speed_down_m_s:
-            raise ValueError("AutopilotConfig.land_speed_m_s exceeds max_speed_down_m_s")
-        if self.timed_setpoints not in (0, 1, 2):
-            raise ValueError(f"AutopilotConfig.timed_setpoints must be 0, 1 or 2, got {self.timed_setpoints!r}")
-        if not 0.0 < self.max_tilt_rad < math.pi / 2:
-            raise ValueError(f"AutopilotConfig.max_tilt_rad must be in (0, pi/2), got {self.max_tilt_rad!r}")
-        if not isinstance(self.attitude_mpc, AttitudeMpcConfig):
-            raise ValueError("AutopilotConfig.attitude_mpc must be an AttitudeMpcConfig")
-        self.gains()  # validates the cascade's gains and limits (> 0 where they must be)
-
-    def gains(self) -> PositionGains:
-        return PositionGains(self.kp_xy, self.kp_z, self.kv_xy, self.kv_z, self.kd_xy, self.kd_z,
-                             self.max_speed_xy_m_s, self.max_speed_up_m_s, self.max_speed_down_m_s)
-
-
-
 _LANDED_AFTER_S = 0.5  # on the ground this long outside LAND -> ON_GROUND (idle in HOLD)
 _REJECT_EVENT_PERIOD_S = 1.0  # at most one STATUSTEXT per rejection reason per this long
 _MAX_EVENTS = 200  # undrained events beyond this are dropped (oldest first)
 _REMEMBERED = "not in OFFBOARD: not applied (remembered for the switch)"  # HOLD's reply to a setpoint
 _MAX_PENDING = 64  # timed setpoints waiting for their stamp (0.5 s ahead of a 100 Hz stream fits)
 _STAMP_TOL_S = 1e-6  # a stamp within this of a physics step is that step (ms stamps, 4 ms steps)
+_WAKE_EARLY_S = 1e-5  # wake_s lies this far before a deadline (> every tolerance above, << a step)
 
 
 class Autopilot:
     """One vehicle's onboard autopilot. See the module docstring for the behaviour."""
 
-    def __init__(self, params: QuadParams, config: AutopilotConfig = AutopilotConfig()) -> None:
+    def __init__(self, params: QuadParams, config: AutopilotConfig = AutopilotConfig(), *,
+                 timer: Callable[[], float] | None = None) -> None:
+        """``timer`` (e.g. ``time.perf_counter``) times each P4 solve call (its result's
+        ``solve_time_s``; without one that is the QP back-end's own time)."""
         if not isinstance(params, QuadParams) or not isinstance(config, AutopilotConfig):
             raise ValueError("Autopilot needs a QuadParams and an AutopilotConfig")
         self.params = params
-        self.config = config
+        self._wake_s = -math.inf  # see wake_s: the next update that may change anything
+        self.deaf_s = 0.0  # simulated seconds the vehicle could not hear (set by its fleet; see _heard)
+        self._config = config
         self._position = PositionController(params, config.gains())
-        self._mpc = AttitudeMpc(params, config.attitude_mpc)
+        self._mpc = AttitudeMpc(params, config.attitude_mpc, timer=timer)
         self._sample_s = config.attitude_mpc.sample_s
         self._armed = False
         self._mode = FlightMode.HOLD
@@ -187,6 +151,30 @@ class Autopilot:
         self._next_solve_t: float | None = None
         self._held_omega = np.zeros(4)
 
+    @property
+    def config(self) -> AutopilotConfig:
+        return self._config
+
+    @config.setter
+    def config(self, config: AutopilotConfig) -> None:
+        """Replace the settings read at use (the parameter protocol does, while running)."""
+        self._config = config
+        self._wake_s = -math.inf
+
+    @property
+    def wake_s(self) -> float:
+        """The simulated time from which :meth:`update` may do more than return its last output
+        again (-inf: at the next physics step; inf: not before an input).
+
+        Between inputs (:meth:`handle`, :meth:`gcs_heartbeat`, a new ``config``) and changes of
+        ground contact, every deadline the autopilot has is known: the next P4 sample, a timed
+        setpoint's stamp, the offboard- and GCS-loss timeouts, the landed-state and disarm
+        delays. Until the earliest of them an update only repeats the held rotor command, so
+        a caller may skip the physics steps with ``t_s < wake_s`` at which ``on_ground`` did
+        not change, and get the same result bit for bit (tests/unit/test_autopilot_wake.py).
+        TAKEOFF watches its altitude at every step."""
+        return self._wake_s
+
     # ---- read-only state ----
     @property
     def armed(self) -> bool:
@@ -213,14 +201,16 @@ class Autopilot:
     # ---- inputs ----
     def gcs_heartbeat(self, t_s: float) -> None:
         _check_time(t_s)
+        self._wake_s = -math.inf
         if self._gcs_lost_latched:
             self._event(Severity.INFO, "GCS connection regained")
             self._gcs_lost_latched = False
-        self._gcs_t = t_s
+        self._gcs_t = self._heard(t_s)
 
     def handle(self, t_s: float, command: object) -> Reply:
         """Act on one command or setpoint; the reply says whether it was taken and why not."""
         _check_time(t_s)
+        self._wake_s = -math.inf
         if isinstance(command, (RotorSetpoint, AttitudeSetpoint)):
             return self._handle_setpoint(t_s, command)
         if isinstance(command, Arm):
@@ -233,8 +223,9 @@ class Autopilot:
             return self._handle_set_mode(t_s, FlightMode.LAND)
         return self._deny(t_s, f"unsupported command {type(command).__name__}", CommandResult.UNSUPPORTED)
 
-    def update(self, t_s: float, state: KinematicView, on_ground: bool, rotor_rad_s: np.ndarray) -> np.ndarray:
-        """One physics step: run failsafes and the active mode; returns the 4 rotor speeds (rad/s)."""
+    def observe(self, t_s: float, state: KinematicView, on_ground: bool) -> None:
+        """The vehicle's present state, which commands are judged against (:meth:`update` does
+        this first; a caller that skips updates calls it before :meth:`handle`)."""
         _check_time(t_s)
         self._state = state
         self._on_ground = bool(on_ground)
@@ -246,6 +237,17 @@ class Autopilot:
                 self._ground_since_t = t_s
         else:
             self._ground_since_t = None
+
+    def update(self, t_s: float, state: KinematicView, on_ground: bool, rotor_rad_s: np.ndarray) -> np.ndarray:
+        """One physics step: run failsafes and the active mode; returns the 4 rotor speeds (rad/s).
+
+        Only needed at the steps :attr:`wake_s` says (and where ``on_ground`` changed)."""
+        self.observe(t_s, state, on_ground)
+        out = self._update(t_s, state, rotor_rad_s)
+        self._wake_s = self._next_wake()
+        return out
+
+    def _update(self, t_s: float, state: KinematicView, rotor_rad_s: np.ndarray) -> np.ndarray:
         if not self._armed:
             self._landed = LandedState.ON_GROUND if self._on_ground else LandedState.IN_AIR
             return np.zeros(4)
@@ -291,11 +293,11 @@ class Autopilot:
         return Reply(CommandResult.ACCEPTED)
 
     def _handle_takeoff(self, t_s: float, altitude_m: float | None) -> Reply:
-        alt = self.config.takeoff_altitude_m if altitude_m is None else altitude_m
+        alt = self._config.takeoff_altitude_m if altitude_m is None else altitude_m
         if isinstance(alt, bool) or not isinstance(alt, (int, float)) or not math.isfinite(alt) \
-                or not 0.0 < alt <= self.config.max_takeoff_altitude_m:
+                or not 0.0 < alt <= self._config.max_takeoff_altitude_m:
             return self._deny(t_s, f"takeoff denied: altitude {alt!r} m not in "
-                                   f"(0, {self.config.max_takeoff_altitude_m:g}]")
+                                   f"(0, {self._config.max_takeoff_altitude_m:g}]")
         if not self._armed:
             return self._deny(t_s, "takeoff denied: disarmed")
         if self._landed is not LandedState.ON_GROUND:
@@ -319,7 +321,7 @@ class Autopilot:
                 return self._deny(t_s, "OFFBOARD denied: disarmed")
             if not self._setpoint_recent(t_s):
                 return self._deny(t_s, "OFFBOARD denied: no setpoint in the last "
-                                       f"{self.config.offboard_timeout_s:g} s (stream setpoints first)")
+                                       f"{self._config.offboard_timeout_s:g} s (stream setpoints first)")
             if self._setpoint is None:  # only timed ones, still waiting: nothing to fly until then
                 return self._deny(t_s, "OFFBOARD denied: no setpoint applied yet (timed setpoints still "
                                        "waiting for their stamp; send one stamped 0 first)")
@@ -335,7 +337,7 @@ class Autopilot:
         return Reply(CommandResult.ACCEPTED)
 
     def _handle_setpoint(self, t_s: float, sp: RotorSetpoint | AttitudeSetpoint) -> Reply:
-        problem = self._setpoint_problem(sp)
+        problem = setpoint_problem(sp, self.params, self._config.max_tilt_rad)
         if problem:
             return self._deny(t_s, f"setpoint rejected: {problem}", severity=Severity.ERROR,
                               key="invalid setpoint")
@@ -350,19 +352,19 @@ class Autopilot:
         if self._mode not in (FlightMode.OFFBOARD, FlightMode.HOLD):
             return self._deny(t_s, f"setpoint rejected: not in OFFBOARD (mode {self._mode.name})")
         at = sp.stamp_s
-        if self.config.timed_setpoints and at is not None:
-            if t_s < at - _STAMP_TOL_S <= t_s + self.config.offboard_timeout_s:
+        if self._config.timed_setpoints and at is not None:
+            if t_s < at - _STAMP_TOL_S <= t_s + self._config.offboard_timeout_s:
                 self._pending = [(a, q) for a, q in self._pending if abs(a - at) > _STAMP_TOL_S]
                 self._pending.append((at, sp))
                 self._pending.sort(key=lambda e: e[0])
                 del self._pending[_MAX_PENDING:]  # full: the furthest ahead waits no more
-                self._setpoint_t = t_s  # the stream is alive (offboard loss failsafe)
+                self._setpoint_t = self._heard(t_s)  # the stream is alive (offboard loss failsafe)
                 if self._mode is FlightMode.HOLD:
                     return Reply(CommandResult.DENIED, _REMEMBERED)
                 return Reply(CommandResult.ACCEPTED, f"applied at t = {at:.3f} s")
-            if at > t_s + self.config.offboard_timeout_s:  # the sender's clock is not ours: nothing to plan on
+            if at > t_s + self._config.offboard_timeout_s:  # the sender's clock is not ours: nothing to plan on
                 return self._deny(t_s, f"setpoint rejected: stamped {at - t_s:.3f} s ahead (more than "
-                                       f"COM_OF_LOSS_T = {self.config.offboard_timeout_s:g} s)",
+                                       f"COM_OF_LOSS_T = {self._config.offboard_timeout_s:g} s)",
                                   severity=Severity.ERROR, key="setpoint stamped too far ahead")
             last = self._setpoint_stamp if self._setpoint_stamp is not None else -math.inf
             if at <= t_s + _STAMP_TOL_S and at > last + _STAMP_TOL_S:
@@ -380,9 +382,9 @@ class Autopilot:
         if self._mode is FlightMode.OFFBOARD:
             if type(sp) is not type(self._setpoint):
                 self._next_solve_t = None  # the next update solves P4 at once
-            self._setpoint, self._setpoint_t = sp, t_s
+            self._setpoint, self._setpoint_t = sp, self._heard(t_s)
             return Reply(CommandResult.ACCEPTED)
-        self._setpoint, self._setpoint_t = sp, t_s  # HOLD: remembered so OFFBOARD can be entered
+        self._setpoint, self._setpoint_t = sp, self._heard(t_s)  # HOLD: remembered so OFFBOARD can be entered
         return Reply(CommandResult.DENIED, _REMEMBERED)
 
     def lockstep_due(self) -> float | None:
@@ -392,7 +394,7 @@ class Autopilot:
         bounded wall time, then :meth:`skip_lockstep`). None: nothing to wait for. So a live
         controller's setpoint acts at its stamp however long its solve took, as PX4 SITL's
         lockstep keeps the simulator and the autopilot in step; real time then runs slower."""
-        if self.config.timed_setpoints != 2 or self._mode is not FlightMode.OFFBOARD or not self._armed:
+        if self._config.timed_setpoints != 2 or self._mode is not FlightMode.OFFBOARD or not self._armed:
             return None
         last, period = self._setpoint_stamp, self._stamp_period_s
         if last is None or period is None or not 0.0 < period <= 1.0:
@@ -418,35 +420,7 @@ class Autopilot:
         if self._mode in (FlightMode.OFFBOARD, FlightMode.HOLD) and self._armed:
             received = self._setpoint_t
             self._take(t_s, due[-1])
-            self._setpoint_t = received if received is not None else t_s
-
-    def _setpoint_problem(self, sp: RotorSetpoint | AttitudeSetpoint) -> str:
-        p = self.params
-        if isinstance(sp, RotorSetpoint):
-            w = _float_array(sp.omega_rad_s)
-            if w is None or w.shape != (4,):
-                return "rotor speeds must be 4 numbers"
-            if not np.all(np.isfinite(w)):
-                return "non-finite rotor speed"
-            if np.any(w < -1e-9) or np.any(w > p.omega_max_rad_s * (1.0 + 1e-9)):
-                return f"rotor speed outside [0, {p.omega_max_rad_s:g}] rad/s"
-            return ""
-        q = _float_array(sp.q_wxyz_enu_flu)
-        if q is None or q.shape != (4,):
-            return "attitude quaternion must be 4 numbers"
-        f = sp.thrust_n
-        if not np.all(np.isfinite(q)) or isinstance(f, bool) or not isinstance(f, (int, float, np.floating)) \
-                or not math.isfinite(f):
-            return "non-finite attitude or thrust"
-        if abs(float(np.linalg.norm(q)) - 1.0) > 0.05:
-            return "attitude quaternion is not a unit quaternion"
-        if not 0.0 <= f <= p.thrust_max_n * (1.0 + 1e-9):
-            return f"thrust {f:g} N outside [0, {p.thrust_max_n:.2f}] N"
-        r = frames.quat_to_matrix(frames.quat_normalize(q))
-        tilt = math.acos(max(-1.0, min(1.0, float(r[2, 2]))))
-        if tilt > self.config.max_tilt_rad:
-            return f"tilt {math.degrees(tilt):.0f} deg beyond {math.degrees(self.config.max_tilt_rad):.0f} deg"
-        return ""
+            self._setpoint_t = received if received is not None else self._heard(t_s)
 
     # ---- modes ----
     def _run_hold(self, t_s: float, s: KinematicView, rotor: np.ndarray) -> np.ndarray:
@@ -465,7 +439,7 @@ class Autopilot:
 
     def _run_takeoff(self, t_s: float, s: KinematicView, rotor: np.ndarray) -> np.ndarray:
         target = self._takeoff_target_enu_m
-        if s.p_enu_m[2] >= target[2] - self.config.takeoff_done_tolerance_m:
+        if s.p_enu_m[2] >= target[2] - self._config.takeoff_done_tolerance_m:
             self.hold_target_enu_m = target.copy()
             self._landed = LandedState.IN_AIR
             self._enter(FlightMode.HOLD, "Takeoff complete: HOLD", keep_p4=True)
@@ -477,14 +451,14 @@ class Autopilot:
                 self._touchdown_t = t_s
                 self._landed = LandedState.ON_GROUND
                 self._event(Severity.INFO, "Touch-down")
-            if t_s - self._touchdown_t >= self.config.land_disarm_delay_s:
+            if t_s - self._touchdown_t >= self._config.land_disarm_delay_s:
                 self._disarm("Landing complete: disarmed")
                 return np.zeros(4)
             return self._idle()
         self._touchdown_t = None
         self._landed = LandedState.LANDING
         target = np.array([self._land_xy_enu_m[0], self._land_xy_enu_m[1], s.p_enu_m[2]])
-        return self._fly_to(t_s, s, rotor, target, -self.config.land_speed_m_s)
+        return self._fly_to(t_s, s, rotor, target, -self._config.land_speed_m_s)
 
     def _run_offboard(self, t_s: float, s: KinematicView, rotor: np.ndarray) -> np.ndarray:
         if self._landed is LandedState.ON_GROUND and not self._on_ground:
@@ -499,6 +473,45 @@ class Autopilot:
             euler_ref = np.array(frames.quat_to_euler(frames.quat_normalize(sp.q_wxyz_enu_flu)))
             self._solve(s, rotor, euler_ref, float(sp.thrust_n))
         return self._held_omega.copy()
+
+    def _next_wake(self) -> float:
+        """:attr:`wake_s` after an update (each case mirrors a branch of _update)."""
+        if not self._armed:
+            return math.inf  # disarmed: only ground contact changes anything (the caller watches it)
+        if self._mode is FlightMode.TAKEOFF:
+            return -math.inf  # the climb ends at an altitude, not at a time
+        c = self._config
+        due = [at for at, _ in self._pending[:1]]  # in stamp order: the first one
+        if self._mode is FlightMode.OFFBOARD and self._setpoint_t is not None:
+            due.append(self._setpoint_t + c.offboard_timeout_s + self.deaf_s)
+        if self._gcs_t is not None and not self._gcs_lost_latched and self._landed is not LandedState.ON_GROUND:
+            due.append(self._gcs_t + c.gcs_timeout_s + self.deaf_s)
+        ground = self._ground_since_t  # not None while on the ground
+        p4 = True
+        if self._mode is FlightMode.LAND:
+            if self._on_ground:
+                if self._touchdown_t is None:
+                    return -math.inf
+                due.append(self._touchdown_t + c.land_disarm_delay_s)
+                p4 = False  # idling on the ground
+        elif self._mode is FlightMode.HOLD:
+            if self._landed is LandedState.ON_GROUND:
+                if not self._on_ground:
+                    return -math.inf
+                p4 = False  # idling on the ground
+            elif ground is not None:
+                due.append(ground + _LANDED_AFTER_S)
+        else:  # OFFBOARD
+            if self._landed is LandedState.ON_GROUND and not self._on_ground:
+                return -math.inf
+            if self._landed is not LandedState.ON_GROUND and ground is not None:
+                due.append(ground + _LANDED_AFTER_S)
+            p4 = not isinstance(self._setpoint, RotorSetpoint)
+        if p4:
+            if self._next_solve_t is None:
+                return -math.inf
+            due.append(self._next_solve_t)
+        return min(due, default=math.inf) - _WAKE_EARLY_S
 
     # ---- helpers ----
     def _fly_to(self, t_s: float, s: KinematicView, rotor: np.ndarray, target: np.ndarray,
@@ -537,13 +550,13 @@ class Autopilot:
         if self._mode is FlightMode.OFFBOARD and not self._setpoint_recent(t_s):
             self._set_hold_here()
             self._enter(FlightMode.HOLD, f"Failsafe: offboard setpoints lost for more than "
-                                         f"{self.config.offboard_timeout_s:g} s: HOLD",
+                                         f"{self._config.offboard_timeout_s:g} s: HOLD",
                         severity=Severity.CRITICAL, failsafe=Failsafe.OFFBOARD_LOST)
         flying = self._landed is not LandedState.ON_GROUND
         if (self._gcs_t is not None and not self._gcs_lost_latched and flying
-                and t_s - self._gcs_t > self.config.gcs_timeout_s):
+                and self._heard(t_s) - self._gcs_t > self._config.gcs_timeout_s):
             self._gcs_lost_latched = True
-            msg = f"Failsafe: no GCS heartbeat for {self.config.gcs_timeout_s:g} s: LAND"
+            msg = f"Failsafe: no GCS heartbeat for {self._config.gcs_timeout_s:g} s: LAND"
             if self._mode is FlightMode.LAND:
                 self._failsafe = Failsafe.GCS_LOST
                 self._event(Severity.CRITICAL, msg)
@@ -568,6 +581,7 @@ class Autopilot:
         if mode is not FlightMode.OFFBOARD and self._mode is FlightMode.OFFBOARD:
             self._setpoint = None  # a new OFFBOARD needs a fresh stream
             self._setpoint_t = None
+            self._offboard_stopped()
         self._mode = mode
         self._failsafe = failsafe
         if mode in (FlightMode.HOLD, FlightMode.OFFBOARD) and self._landed in (LandedState.TAKING_OFF,
@@ -576,6 +590,7 @@ class Autopilot:
         self._event(severity, text)
 
     def _disarm(self, text: str) -> None:
+        self._offboard_stopped()
         self._armed = False
         self._mode = FlightMode.HOLD
         self._failsafe = Failsafe.NONE
@@ -601,14 +616,26 @@ class Autopilot:
 
     def _idle(self) -> np.ndarray:
         self._next_solve_t = None
-        return np.full(4, min(max(self.config.idle_omega_rad_s, self.params.omega_min_rad_s),
+        return np.full(4, min(max(self._config.idle_omega_rad_s, self.params.omega_min_rad_s),
                               self.params.omega_max_rad_s))
 
     def _ground_for(self, t_s: float) -> float:
         return 0.0 if self._ground_since_t is None else t_s - self._ground_since_t
 
     def _setpoint_recent(self, t_s: float) -> bool:
-        return self._setpoint_t is not None and t_s - self._setpoint_t <= self.config.offboard_timeout_s
+        return self._setpoint_t is not None and self._heard(t_s) - self._setpoint_t <= self._config.offboard_timeout_s
+
+    def _heard(self, t_s: float) -> float:
+        """``t_s`` on the clock the failsafe timers count: simulated time less the deaf time."""
+        return t_s - self.deaf_s
+
+    def _offboard_stopped(self) -> None:
+        """Offboard control stopped (OFFBOARD left, a failsafe, disarmed): timed setpoints and
+        lockstep off, so a controller that died does not leave the vehicle waiting for it."""
+        if self._config.timed_setpoints:
+            self._config = replace(self._config, timed_setpoints=0)
+            self._pending = []
+            self._event(Severity.INFO, "COM_OF_TIMED reset to 0: offboard control stopped")
 
     def _event(self, severity: Severity, text: str) -> None:
         log.info("%s: %s", severity.name, text)
@@ -631,9 +658,3 @@ def _check_time(t_s: float) -> None:
     if isinstance(t_s, bool) or not isinstance(t_s, (int, float, np.floating)) or not math.isfinite(t_s):
         raise ValueError(f"t_s must be a finite number of seconds, got {t_s!r}")
 
-
-def _float_array(v: object) -> np.ndarray | None:
-    try:
-        return np.asarray(v, dtype=float).reshape(-1)
-    except (TypeError, ValueError):
-        return None

@@ -33,7 +33,7 @@ from vehicles.params import QuadParams
 __all__ = [
     "DynamicsModel", "NUMPY_OPS", "STATE_SIZE", "paper_derivative", "rigid_body_derivative",
     "mixer_matrix", "wrench_from_rotor_speeds", "rotor_speeds_from_wrench", "gyro_omega",
-    "clip_rotor_speeds", "KinematicView", "view", "initial_state", "apply_ground_contact",
+    "clip_rotor_speeds", "KinematicView", "view", "initial_state", "ground_contact", "apply_ground_contact",
 ]
 
 
@@ -44,7 +44,9 @@ class DynamicsModel(enum.Enum):
 
 STATE_SIZE = {DynamicsModel.PAPER: 12, DynamicsModel.RIGID_BODY: 17}
 
-NUMPY_OPS = SimpleNamespace(sin=math.sin, cos=math.cos, stack=lambda xs: np.array(xs, dtype=float))
+NUMPY_OPS = SimpleNamespace(sin=math.sin, cos=math.cos, atan2=math.atan2,
+                            stack=lambda xs: np.array(xs, dtype=float),
+                            if_else=lambda c, a, b: a if c else b)
 
 
 def mixer_matrix(p: QuadParams) -> np.ndarray:
@@ -63,9 +65,18 @@ def gyro_omega(omega: Any) -> Any:
     return omega[1] + omega[3] - omega[0] - omega[2]
 
 
-def wrench_from_rotor_speeds(omega: Any, p: QuadParams) -> tuple[Any, Any, Any, Any]:
-    """Eq. (4): thrust F and body torques (tau_x, tau_y, tau_z) from the rotor speeds."""
-    w1, w2, w3, w4 = omega[0] ** 2, omega[1] ** 2, omega[2] ** 2, omega[3] ** 2
+def _square(v: Any) -> Any:
+    return v ** 2
+
+
+def wrench_from_rotor_speeds(omega: Any, p: QuadParams, ops: Any = None) -> tuple[Any, Any, Any, Any]:
+    """Eq. (4): thrust F and body torques (tau_x, tau_y, tau_z) from the rotor speeds.
+
+    ``ops.square`` (if given) squares: Python's ``v ** 2`` calls libm's ``pow``, which is not
+    always ``v * v`` rounded, so compiled code that must match it bit for bit squares with
+    ``pow`` too (:mod:`vehicles.batch`)."""
+    sq = getattr(ops, "square", _square)
+    w1, w2, w3, w4 = sq(omega[0]), sq(omega[1]), sq(omega[2]), sq(omega[3])
     lb = p.arm_m * p.b_thrust
     return (p.b_thrust * (w1 + w2 + w3 + w4), lb * (w4 - w2), lb * (w3 - w1),
             p.d_drag * (w2 + w4 - w1 - w3))
@@ -101,7 +112,7 @@ def paper_derivative(x: Any, omega: Any, p: QuadParams, ops: Any = NUMPY_OPS) ->
     sin, cos = ops.sin, ops.cos
     phi, theta, psi = x[3], x[4], x[5]
     dphi, dtheta, dpsi = x[9], x[10], x[11]
-    f, tx, ty, tz = wrench_from_rotor_speeds(omega, p)
+    f, tx, ty, tz = wrench_from_rotor_speeds(omega, p, ops)
     om = gyro_omega(omega)
     f_m = f / p.mass_kg
     ix, iy, iz, jr = p.ix_kg_m2, p.iy_kg_m2, p.iz_kg_m2, p.jr_kg_m2
@@ -117,13 +128,17 @@ def paper_derivative(x: Any, omega: Any, p: QuadParams, ops: Any = NUMPY_OPS) ->
     ])
 
 
-def rigid_body_derivative(x: np.ndarray, omega_cmd: np.ndarray, p: QuadParams) -> np.ndarray:
-    """dx/dt of the 17-state rigid-body model for commanded rotor speeds ``omega_cmd``."""
+def rigid_body_derivative(x: Any, omega_cmd: Any, p: QuadParams, ops: Any = NUMPY_OPS) -> Any:
+    """dx/dt of the 17-state rigid-body model for commanded rotor speeds ``omega_cmd``.
+
+    Written element by element against ``ops`` (as :func:`paper_derivative`), so the batched
+    plant (:mod:`vehicles.batch`) integrates these very equations in compiled code.
+    """
     qw, qx, qy, qz = x[3], x[4], x[5], x[6]
-    v = x[7:10]
+    vx, vy, vz = x[7], x[8], x[9]
     wx, wy, wz = x[10], x[11], x[12]
-    omega = x[13:17]
-    f, tx, ty, tz = wrench_from_rotor_speeds(omega, p)
+    omega = (x[13], x[14], x[15], x[16])
+    f, tx, ty, tz = wrench_from_rotor_speeds(omega, p, ops)
     om = gyro_omega(omega)
     # Thrust axis = third column of R(q).
     bx = 2.0 * (qx * qz + qw * qy)
@@ -132,28 +147,26 @@ def rigid_body_derivative(x: np.ndarray, omega_cmd: np.ndarray, p: QuadParams) -
     f_m = f / p.mass_kg
     k = p.drag_lin_n_s_m / p.mass_kg
     ix, iy, iz, jr = p.ix_kg_m2, p.iy_kg_m2, p.iz_kg_m2, p.jr_kg_m2
-    dq = 0.5 * np.array([
-        -qx * wx - qy * wy - qz * wz,
-        qw * wx + qy * wz - qz * wy,
-        qw * wy - qx * wz + qz * wx,
-        qw * wz + qx * wy - qy * wx,
-    ])
-    # I dw = tau - w x (I w) - w x (0, 0, Jr Omega)
-    dw = np.array([
+    tau = p.rotor_tau_s
+    return ops.stack([
+        vx, vy, vz,
+        # quaternion kinematics: dq = q * (0, w) / 2
+        0.5 * (-qx * wx - qy * wy - qz * wz),
+        0.5 * (qw * wx + qy * wz - qz * wy),
+        0.5 * (qw * wy - qx * wz + qz * wx),
+        0.5 * (qw * wz + qx * wy - qy * wx),
+        bx * f_m - k * vx,
+        by * f_m - k * vy,
+        bz * f_m - p.g_m_s2 - k * vz,
+        # I dw = tau - w x (I w) - w x (0, 0, Jr Omega)
         (tx - (iz - iy) * wy * wz - jr * wy * om) / ix,
         (ty - (ix - iz) * wz * wx + jr * wx * om) / iy,
         (tz - (iy - ix) * wx * wy) / iz,
+        (omega_cmd[0] - omega[0]) / tau,
+        (omega_cmd[1] - omega[1]) / tau,
+        (omega_cmd[2] - omega[2]) / tau,
+        (omega_cmd[3] - omega[3]) / tau,
     ])
-    domega = (np.asarray(omega_cmd, dtype=float) - omega) / p.rotor_tau_s
-    out = np.empty(17)
-    out[0:3] = v
-    out[3:7] = dq
-    out[7] = bx * f_m - k * v[0]
-    out[8] = by * f_m - k * v[1]
-    out[9] = bz * f_m - p.g_m_s2 - k * v[2]
-    out[10:13] = dw
-    out[13:17] = domega
-    return out
 
 
 @dataclass(frozen=True, slots=True)
@@ -195,25 +208,43 @@ def initial_state(model: DynamicsModel, p_enu_m: Any = (0.0, 0.0, 0.0), yaw_rad:
     return x
 
 
+def ground_contact(model: DynamicsModel, x: Any, ops: Any = NUMPY_OPS,
+                   ground_z_m: float = 0.0) -> tuple[list[Any], Any]:
+    """The state after the ground contact of :func:`apply_ground_contact`, element by element
+    against ``ops`` (so the batched plant compiles the same rule): (new elements, on ground)."""
+    n = STATE_SIZE[model]
+    low = x[2] <= ground_z_m
+    vz_i = 8 if model is DynamicsModel.PAPER else 9
+    lifting = x[vz_i] > 0.0
+    if model is DynamicsModel.PAPER:
+        level = {3: 0.0, 4: 0.0, **{i: 0.0 for i in range(6, 12)}}
+    else:
+        sq = getattr(ops, "square", _square)
+        yaw = ops.atan2(2.0 * (x[3] * x[6] + x[4] * x[5]), 1.0 - 2.0 * (sq(x[5]) + sq(x[6])))
+        level = {3: ops.cos(yaw / 2.0), 4: 0.0, 5: 0.0, 6: ops.sin(yaw / 2.0), **{i: 0.0 for i in range(7, 13)}}
+    out = []
+    for i in range(n):
+        if i == 2:
+            out.append(ops.if_else(low, ground_z_m, x[i]))
+        elif i in (vz_i - 2, vz_i - 1):  # horizontal velocity: zero whether lifting off or not
+            out.append(ops.if_else(low, 0.0, x[i]))
+        elif i in level:  # resting: levelled (yaw kept) and still; lifting off: untouched
+            out.append(ops.if_else(low, ops.if_else(lifting, x[i], level[i]), x[i]))
+        else:
+            out.append(x[i])
+    return out, low
+
+
 def apply_ground_contact(model: DynamicsModel, x: np.ndarray, ground_z_m: float = 0.0) -> bool:
     """Keep the vehicle on or above the ground plane; returns True when it rests on it.
 
     An inelastic contact: below the ground the vehicle is put back on it, downward velocity
-    and all angular motion are removed, and the attitude is levelled (keeping yaw). Applied
-    after each integration step; the derivatives themselves stay contact-free.
+    and all angular motion are removed, and the attitude is levelled (keeping yaw); lifting
+    off, only the vertical motion survives. Applied after each integration step; the
+    derivatives themselves stay contact-free. The rule itself is :func:`ground_contact`.
     """
     if x[2] > ground_z_m:
         return False
-    x[2] = ground_z_m
-    vz_index = 8 if model is DynamicsModel.PAPER else 9
-    if x[vz_index] > 0.0:  # lifting off: only the vertical motion survives
-        x[vz_index - 2:vz_index] = 0.0
-        return True
-    if model is DynamicsModel.PAPER:
-        x[3:5] = 0.0  # level, keep yaw
-        x[6:12] = 0.0
-    else:
-        yaw = math.atan2(2.0 * (x[3] * x[6] + x[4] * x[5]), 1.0 - 2.0 * (x[5] ** 2 + x[6] ** 2))
-        x[3:7] = (math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0))
-        x[7:13] = 0.0
+    new, _ = ground_contact(model, x, NUMPY_OPS, ground_z_m)
+    x[:] = new
     return True

@@ -18,7 +18,7 @@ map_projection does; it is exact enough for the few hundred metres a SITL swarm 
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -30,6 +30,8 @@ __all__ = [
     "euler_enu_to_ned", "euler_ned_to_enu", "yaw_enu_to_ned", "yaw_ned_to_enu",
     "wrap_pi", "local_ned_to_geodetic", "geodetic_to_local_ned", "EARTH_RADIUS_M",
     "body_rates_to_euler_rates", "euler_rates_to_body_rates",
+    "rows_enu_to_ned", "rows_flu_to_frd", "rows_euler_to_quat", "rows_quat_to_euler",
+    "rows_quat_enu_flu_to_ned_frd", "rows_euler_enu_to_ned",
 ]
 
 # x_ned = T_NED_ENU @ x_enu (its own inverse).
@@ -39,22 +41,22 @@ T_FLU_FRD = np.diag([1.0, -1.0, -1.0])
 EARTH_RADIUS_M = 6_371_000.0
 
 
-def enu_to_ned(v_enu: Sequence[float]) -> np.ndarray:
+def enu_to_ned(v_enu: Sequence[float] | np.ndarray) -> np.ndarray:
     """A world vector (position, velocity, acceleration) from ENU to NED: (y, x, -z)."""
     return np.array([v_enu[1], v_enu[0], -v_enu[2]], dtype=float)
 
 
-def ned_to_enu(v_ned: Sequence[float]) -> np.ndarray:
+def ned_to_enu(v_ned: Sequence[float] | np.ndarray) -> np.ndarray:
     """A world vector from NED to ENU (the same permutation)."""
     return np.array([v_ned[1], v_ned[0], -v_ned[2]], dtype=float)
 
 
-def flu_to_frd(v_flu: Sequence[float]) -> np.ndarray:
+def flu_to_frd(v_flu: Sequence[float] | np.ndarray) -> np.ndarray:
     """A body vector (angular rate, force, torque) from FLU to FRD: (x, -y, -z)."""
     return np.array([v_flu[0], -v_flu[1], -v_flu[2]], dtype=float)
 
 
-def frd_to_flu(v_frd: Sequence[float]) -> np.ndarray:
+def frd_to_flu(v_frd: Sequence[float] | np.ndarray) -> np.ndarray:
     """A body vector from FRD to FLU (the same sign flip)."""
     return np.array([v_frd[0], -v_frd[1], -v_frd[2]], dtype=float)
 
@@ -84,7 +86,7 @@ def matrix_to_euler(r: np.ndarray) -> tuple[float, float, float]:
     return roll, pitch, yaw
 
 
-def quat_normalize(q: Sequence[float]) -> np.ndarray:
+def quat_normalize(q: Sequence[float] | np.ndarray) -> np.ndarray:
     """Unit quaternion (w, x, y, z) with w >= 0; raises on a zero or non-finite input."""
     qa = np.asarray(q, dtype=float)
     n = float(np.linalg.norm(qa))
@@ -94,7 +96,7 @@ def quat_normalize(q: Sequence[float]) -> np.ndarray:
     return -qa if qa[0] < 0.0 else qa
 
 
-def quat_to_matrix(q: Sequence[float]) -> np.ndarray:
+def quat_to_matrix(q: Sequence[float] | np.ndarray) -> np.ndarray:
     """Rotation matrix of a unit quaternion (w, x, y, z)."""
     w, x, y, z = (float(c) for c in q)
     return np.array([
@@ -135,12 +137,12 @@ def euler_to_quat(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarr
     ])
 
 
-def quat_to_euler(q: Sequence[float]) -> tuple[float, float, float]:
+def quat_to_euler(q: Sequence[float] | np.ndarray) -> tuple[float, float, float]:
     """ZYX Euler angles (roll, pitch, yaw) of a quaternion (w, x, y, z)."""
     return matrix_to_euler(quat_to_matrix(q))
 
 
-def quat_multiply(a: Sequence[float], b: Sequence[float]) -> np.ndarray:
+def quat_multiply(a: Sequence[float] | np.ndarray, b: Sequence[float] | np.ndarray) -> np.ndarray:
     """Hamilton product a * b, both (w, x, y, z)."""
     aw, ax, ay, az = a
     bw, bx, by, bz = b
@@ -152,12 +154,12 @@ def quat_multiply(a: Sequence[float], b: Sequence[float]) -> np.ndarray:
     ])
 
 
-def quat_enu_flu_to_ned_frd(q_enu_flu: Sequence[float]) -> np.ndarray:
+def quat_enu_flu_to_ned_frd(q_enu_flu: Sequence[float] | np.ndarray) -> np.ndarray:
     """Body-to-world attitude from ENU/FLU (inside) to NED/FRD (MAVLink)."""
     return matrix_to_quat(T_NED_ENU @ quat_to_matrix(q_enu_flu) @ T_FLU_FRD)
 
 
-def quat_ned_frd_to_enu_flu(q_ned_frd: Sequence[float]) -> np.ndarray:
+def quat_ned_frd_to_enu_flu(q_ned_frd: Sequence[float] | np.ndarray) -> np.ndarray:
     """Body-to-world attitude from NED/FRD (MAVLink) to ENU/FLU (inside)."""
     return matrix_to_quat(T_NED_ENU @ quat_to_matrix(quat_normalize(q_ned_frd)) @ T_FLU_FRD)
 
@@ -182,7 +184,7 @@ def euler_ned_to_enu(roll_rad: float, pitch_rad: float, yaw_rad: float) -> tuple
     return matrix_to_euler(T_NED_ENU @ euler_to_matrix(roll_rad, pitch_rad, yaw_rad) @ T_FLU_FRD)
 
 
-def local_ned_to_geodetic(p_ned_m: Sequence[float], home_lat_deg: float, home_lon_deg: float,
+def local_ned_to_geodetic(p_ned_m: Sequence[float] | np.ndarray, home_lat_deg: float, home_lon_deg: float,
                           home_alt_m: float) -> tuple[float, float, float]:
     """(lat_deg, lon_deg, alt_m AMSL) of a local NED position about a home."""
     lat0 = math.radians(home_lat_deg)
@@ -211,7 +213,7 @@ def geodetic_to_local_ned(lat_deg: float, lon_deg: float, alt_m: float, home_lat
     return np.array([north * EARTH_RADIUS_M, east * EARTH_RADIUS_M, home_alt_m - alt_m])
 
 
-def body_rates_to_euler_rates(roll_rad: float, pitch_rad: float, w_body: Sequence[float]) -> np.ndarray:
+def body_rates_to_euler_rates(roll_rad: float, pitch_rad: float, w_body: Sequence[float] | np.ndarray) -> np.ndarray:
     """ZYX Euler-angle rates (droll, dpitch, dyaw) from body rates (FLU with ENU, or FRD with NED).
 
     d(euler)/dt = W(roll, pitch) w with W = [[1, sr tp, cr tp], [0, cr, -sr], [0, sr/cp, cr/cp]];
@@ -230,7 +232,8 @@ def body_rates_to_euler_rates(roll_rad: float, pitch_rad: float, w_body: Sequenc
     ])
 
 
-def euler_rates_to_body_rates(roll_rad: float, pitch_rad: float, euler_rates: Sequence[float]) -> np.ndarray:
+def euler_rates_to_body_rates(roll_rad: float, pitch_rad: float,
+                              euler_rates: Sequence[float] | np.ndarray) -> np.ndarray:
     """Body rates from ZYX Euler-angle rates: w = W^-1 d(euler)/dt (inverse of the above).
 
     W^-1 = [[1, 0, -sp], [0, cr, sr cp], [0, -sr, cr cp]]; defined at every attitude.
@@ -239,3 +242,58 @@ def euler_rates_to_body_rates(roll_rad: float, pitch_rad: float, euler_rates: Se
     cp, sp = math.cos(pitch_rad), math.sin(pitch_rad)
     dr, dp, dy = (float(c) for c in euler_rates)
     return np.array([dr - sp * dy, cr * dp + sr * cp * dy, -sr * dp + cr * cp * dy])
+
+
+# ---- the same conversions on (N, k) arrays, one row per vehicle (telemetry of many vehicles at
+# once; closed forms, equal to the functions above to rounding: tests/unit/test_frames.py) ----
+
+_SQRT_HALF = math.sqrt(0.5)
+
+
+def rows_enu_to_ned(v_enu: np.ndarray) -> np.ndarray:
+    """:func:`enu_to_ned` of each row of an (N, 3) array."""
+    return v_enu[:, [1, 0, 2]] * np.array([1.0, 1.0, -1.0])
+
+
+def rows_flu_to_frd(v_flu: np.ndarray) -> np.ndarray:
+    """:func:`flu_to_frd` of each row of an (N, 3) array."""
+    return v_flu * np.array([1.0, -1.0, -1.0])
+
+
+def rows_euler_to_quat(euler_rad: np.ndarray) -> np.ndarray:
+    """:func:`euler_to_quat` of each row (roll, pitch, yaw) of an (N, 3) array: (N, 4), w >= 0."""
+    h = 0.5 * euler_rad
+    c, s = np.cos(h), np.sin(h)
+    cr, cp, cy, sr, sp, sy = c[:, 0], c[:, 1], c[:, 2], s[:, 0], s[:, 1], s[:, 2]
+    q = np.stack([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+                  cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy], axis=1)
+    return _rows_unit_w_positive(q)
+
+
+def rows_quat_to_euler(q: np.ndarray) -> np.ndarray:
+    """:func:`quat_to_euler` of each row (w, x, y, z) of an (N, 4) array of unit quaternions."""
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    r20 = 2 * (x * z - w * y)
+    roll = np.arctan2(2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(-r20, -1.0, 1.0))
+    yaw = np.arctan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
+    return np.stack([roll, pitch, yaw], axis=1)
+
+
+def rows_quat_enu_flu_to_ned_frd(q_enu_flu: np.ndarray) -> np.ndarray:
+    """:func:`quat_enu_flu_to_ned_frd` of each row of an (N, 4) array: q_ned_enu * q * q_flu_frd,
+    with q_ned_enu = (0, 1, 1, 0) / sqrt(2) and q_flu_frd = (0, 1, 0, 0); w >= 0."""
+    w, x, y, z = q_enu_flu[:, 0], q_enu_flu[:, 1], q_enu_flu[:, 2], q_enu_flu[:, 3]
+    q = _SQRT_HALF * np.stack([w + z, x + y, x - y, w - z], axis=1)
+    return _rows_unit_w_positive(q)
+
+
+def rows_euler_enu_to_ned(euler_rad: np.ndarray) -> np.ndarray:
+    """:func:`euler_enu_to_ned` of each row: (roll, -pitch, pi/2 - yaw wrapped to [-pi, pi))."""
+    yaw = (math.pi / 2.0 - euler_rad[:, 2] + math.pi) % (2.0 * math.pi) - math.pi
+    return np.stack([euler_rad[:, 0], -euler_rad[:, 1], yaw], axis=1)
+
+
+def _rows_unit_w_positive(q: np.ndarray) -> np.ndarray:
+    q = q / np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]
+    return np.where(q[:, :1] < 0.0, -q, q)

@@ -1,20 +1,20 @@
-"""The vehicle's MAVLink adapter: the ONLY module in ``vehicles/`` that imports pymavlink.
+"""The vehicle's MAVLink adapter (with :mod:`vehicles.mavlink_out` and :mod:`vehicles.mavlink_signing`,
+the only modules of ``vehicles/`` that import pymavlink).
 
-It translates at the boundary and nothing else (DESIGN.md sections 2-3):
+It translates at the boundary and nothing else (docs/mavlink.md):
 
 * inbound datagrams -> typed items (:func:`MavlinkDecoder.decode`): autopilot commands
   (:class:`~vehicles.commands.Arm`, ``SetMode``, ``Land``, a takeoff request), setpoints
   (``RotorSetpoint``, ``AttitudeSetpoint``) already converted to ENU/FLU and SI, parameter
   and stream requests, and the *reasons* for rejecting bad input (malformed bytes, unknown
   message ids, non-finite or out-of-range values). The decoder validates; it never applies.
-* a :class:`Snapshot` of the vehicle -> encoded telemetry bytes (:class:`TelemetryEncoder`),
-  NED/FRD and MAVLink scalings, every conversion through :mod:`vehicles.frames`.
+  With a signing key, every message that could change the vehicle (:func:`needs_signature`)
+  must be validly signed, else it becomes :class:`Unauthenticated`; read-only ones stay open.
+  A datagram is decoded up to a given number of messages; the rest is counted, not parsed.
+* (outbound, in :mod:`vehicles.mavlink_out`: a snapshot of the vehicle -> telemetry bytes);
 * PX4's custom-mode numbering (``main_mode << 16 | sub_mode << 24``), so QGroundControl,
   MAVProxy and MAVSDK name our modes: HOLD = AUTO.LOITER, TAKEOFF = AUTO.TAKEOFF,
   LAND = AUTO.LAND, OFFBOARD = OFFBOARD.
-
-Encoding is done once per message and the bytes are sent to every peer by the caller, since
-pymavlink is pure Python and packing is the dominant cost of a stream.
 """
 
 from __future__ import annotations
@@ -25,25 +25,33 @@ import os
 from dataclasses import dataclass
 from typing import Union
 
-os.environ["MAVLINK20"] = "1"  # before pymavlink is imported (DESIGN.md section 3)
+os.environ["MAVLINK20"] = "1"  # before pymavlink is imported (docs/mavlink.md)
 
-import numpy as np  # noqa: E402
-from pymavlink.dialects.v20 import common as mav  # noqa: E402
+import numpy as np
+from pymavlink.dialects.v20 import common as mav
 
-from vehicles import frames  # noqa: E402
-from vehicles.commands import (  # noqa: E402
-    Arm, AttitudeSetpoint, CommandResult, Failsafe, FlightMode, Land, LandedState,
-    RotorSetpoint, SetMode,
+from vehicles import frames
+from vehicles.commands import (
+    Arm,
+    AttitudeSetpoint,
+    CommandResult,
+    FlightMode,
+    Land,
+    LandedState,
+    RotorSetpoint,
+    SetMode,
 )
-from vehicles.dynamics import KinematicView  # noqa: E402
-from vehicles.params import QuadParams  # noqa: E402
+from vehicles.mavlink_signing import SIGNED_MESSAGES, AuthProblem, SigningKey, VerifyingParser, needs_signature
+from vehicles.params import QuadParams
 
 __all__ = [
     "mav", "COMPONENT_ID", "FORCE_ARM_MAGIC", "GeoOrigin", "DEFAULT_ORIGIN", "px4_custom_mode",
-    "flight_mode_from_px4", "Snapshot", "TelemetryEncoder", "MavlinkDecoder", "STREAMABLE", "P4_SOLVE_NAME",
+    "flight_mode_from_px4", "MavlinkDecoder", "P4_SOLVE_NAME", "SOFTWARE_VERSION", "CAPABILITIES", "SENSORS",
+    "LANDED_OF",
     "Malformed", "UnknownMessage", "GcsHeartbeat", "CommandRequest", "Setpoint", "BadSetpoint", "SetpointProblem",
     "SetInterval", "GetInterval", "TakeoffRequest", "RequestMessage", "Unsupported", "Invalid", "ParamList",
     "ParamRead", "ParamSet", "TimesyncRequest", "LegacySetMode", "MissionListRequest", "MAV_RESULT_OF",
+    "SetupSigning", "Unauthenticated", "Decoded", "count_frames",
 ]
 
 COMPONENT_ID = mav.MAV_COMP_ID_AUTOPILOT1
@@ -68,12 +76,12 @@ MAV_RESULT_OF = {
     CommandResult.ACCEPTED: mav.MAV_RESULT_ACCEPTED, CommandResult.DENIED: mav.MAV_RESULT_DENIED,
     CommandResult.FAILED: mav.MAV_RESULT_FAILED, CommandResult.UNSUPPORTED: mav.MAV_RESULT_UNSUPPORTED,
 }
-_LANDED_OF = {
+LANDED_OF = {
     LandedState.ON_GROUND: mav.MAV_LANDED_STATE_ON_GROUND, LandedState.TAKING_OFF: mav.MAV_LANDED_STATE_TAKEOFF,
     LandedState.IN_AIR: mav.MAV_LANDED_STATE_IN_AIR, LandedState.LANDING: mav.MAV_LANDED_STATE_LANDING,
 }
 # Everything a simulated vehicle has, always healthy; PREARM_CHECK is what MAVSDK calls "armable".
-_SENSORS = (mav.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+SENSORS = (mav.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav.MAV_SYS_STATUS_SENSOR_3D_ACCEL
             | mav.MAV_SYS_STATUS_SENSOR_3D_MAG | mav.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
             | mav.MAV_SYS_STATUS_SENSOR_GPS | mav.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
             | mav.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION | mav.MAV_SYS_STATUS_SENSOR_YAW_POSITION
@@ -130,6 +138,24 @@ class UnknownMessage:
 @dataclass(frozen=True, slots=True)
 class GcsHeartbeat:
     sysid: int
+    authenticated: bool = True  # signed, or the vehicle has no key: it feeds the GCS-loss failsafe
+
+
+@dataclass(frozen=True, slots=True)
+class Unauthenticated:
+    """A message that could change the vehicle, not (validly) signed while the vehicle has a key."""
+
+    what: str  # e.g. "COMMAND_LONG 400", "PARAM_SET"
+    problem: AuthProblem
+    src_sysid: int
+    src_compid: int
+
+
+@dataclass(frozen=True, slots=True)
+class SetupSigning:
+    """SETUP_SIGNING (validly signed, or to a vehicle without a key): refused, keys are set at start."""
+
+    src_sysid: int
 
 
 @dataclass(frozen=True, slots=True)
@@ -185,7 +211,7 @@ class CommandRequest:
 
 @dataclass(frozen=True, slots=True)
 class Setpoint:
-    value: Union[RotorSetpoint, AttitudeSetpoint]
+    value: RotorSetpoint | AttitudeSetpoint
 
 
 class SetpointProblem(enum.Enum):
@@ -240,7 +266,35 @@ class LegacySetMode:
 
 
 Inbound = Union[Malformed, UnknownMessage, GcsHeartbeat, CommandRequest, Setpoint, BadSetpoint,
-                ParamList, ParamRead, ParamSet, TimesyncRequest, LegacySetMode, MissionListRequest]
+                ParamList, ParamRead, ParamSet, TimesyncRequest, LegacySetMode, MissionListRequest,
+                Unauthenticated, SetupSigning]
+
+
+@dataclass(frozen=True, slots=True)
+class Decoded:
+    """What one datagram held: its items, the messages parsed (a run of bad bytes is one),
+    how many frames were left unparsed (over the cap), and whether any frame was validly signed."""
+
+    items: list[Inbound]
+    parsed: int = 0
+    dropped: int = 0
+    signed: bool = False
+
+
+def count_frames(data: bytes | bytearray, start: int = 0) -> int:
+    """How many MAVLink frames ``data[start:]`` holds, read from their headers only (a run of
+    bytes that is not a frame counts as one); what a capped datagram was not decoded for."""
+    n, i, end = 0, start, len(data)
+    while i < end:
+        stx = data[i]
+        if stx == 0xFD and i + 3 <= end:
+            i += 12 + data[i + 1] + (13 if data[i + 2] & 0x01 else 0)
+        elif stx == 0xFE and i + 2 <= end:
+            i += 8 + data[i + 1]
+        else:
+            return n + 1
+        n += 1
+    return n
 
 
 def _finite(*xs: float) -> bool:
@@ -248,35 +302,57 @@ def _finite(*xs: float) -> bool:
 
 
 class MavlinkDecoder:
-    """Datagrams -> typed inbound items for the vehicle ``sysid``. Validation only, no state."""
+    """Datagrams -> typed inbound items for the vehicle ``sysid``. Validation only, no state
+    (but the signature timestamps of each sender's stream, which replay protection needs)."""
 
-    def __init__(self, sysid: int, params: QuadParams, origin: GeoOrigin = DEFAULT_ORIGIN) -> None:
+    def __init__(self, sysid: int, params: QuadParams, origin: GeoOrigin = DEFAULT_ORIGIN,
+                 signing: SigningKey | None = None) -> None:
         self.sysid = sysid
         self.params = params
         self.origin = origin
-        self._parser = mav.MAVLink(None, srcSystem=sysid, srcComponent=COMPONENT_ID)
-        self._parser.robust_parsing = True
+        self._parser = VerifyingParser(signing, sysid, COMPONENT_ID)
+
+    @property
+    def signing(self) -> bool:
+        return self._parser.keyed
 
     def _for_us(self, target_system: int, target_component: int | None = None) -> bool:
         return target_system in (0, self.sysid) and target_component in (None, 0, COMPONENT_ID)
 
-    def decode(self, datagram: bytes) -> list[Inbound]:
-        """Every item in one UDP datagram (each datagram is parsed on its own)."""
+    def decode(self, datagram: bytes, max_messages: int = 1 << 30) -> Decoded:
+        """The items of one UDP datagram (parsed on its own), at most ``max_messages`` messages
+        (a run of bad bytes counts as one); the frames beyond are counted in ``dropped``."""
         p = self._parser
-        p.buf, p.buf_index, p.expected_length = bytearray(), 0, mav.HEADER_LEN_V1 + 2
-        p.have_prefix_error = False
-        try:
-            msgs = p.parse_buffer(datagram) or []
-        except Exception as exc:  # pymavlink raises a variety of errors on hostile bytes
-            return [Malformed(f"unparsable datagram: {exc}")]
+        p.reset()
         out: list[Inbound] = []
-        for m in msgs:
-            item = self._item(m)
-            if item is not None:
-                out.append(item)
-        if p.buf_len() > 0:
-            out.append(Malformed(f"truncated packet ({p.buf_len()} bytes left over)"))
-        return out
+        if max_messages <= 0:
+            return Decoded(out, 0, count_frames(datagram))
+        n, signed = 0, False
+        try:
+            m = p.parse_char(datagram)
+            while m is not None:
+                n += 1
+                signed = signed or m.get_signed()
+                item = self._item(m)
+                if item is not None:
+                    out.append(item)
+                if n >= max_messages:
+                    break
+                m = p.parse_char(b"")
+        except Exception as exc:  # pymavlink raises a variety of errors on hostile bytes
+            return Decoded([*out, Malformed(f"unparsable datagram: {exc}")], n + 1)
+        left = p.buf_len()
+        if left > 0 and n >= max_messages:
+            return Decoded(out, n, count_frames(p.buf, p.buf_index), signed)
+        if left > 0:
+            out.append(Malformed(f"truncated packet ({left} bytes left over)"))
+        return Decoded(out, n, 0, signed)
+
+    def _unauthenticated(self, m, what: str) -> Unauthenticated | None:
+        problem = self._parser.problem(m)
+        if problem is None:
+            return None
+        return Unauthenticated(what, problem, m.get_srcSystem(), m.get_srcComponent())
 
     def _item(self, m) -> Inbound | None:
         mid = m.get_msgId()
@@ -285,35 +361,44 @@ class MavlinkDecoder:
         if mid == mav.MAVLINK_MSG_ID_UNKNOWN:
             return UnknownMessage(int(m.get_type().rsplit("_", 1)[-1]))
         if mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
-            return GcsHeartbeat(m.get_srcSystem()) if m.type == mav.MAV_TYPE_GCS else None
-        if mid in (mav.MAVLINK_MSG_ID_COMMAND_LONG, mav.MAVLINK_MSG_ID_COMMAND_INT):
-            if not self._for_us(m.target_system, m.target_component):
+            return GcsHeartbeat(m.get_srcSystem(), self._parser.problem(m) is None) if m.type == mav.MAV_TYPE_GCS else None
+        if mid in SIGNED_MESSAGES:
+            if not self._for_us(m.target_system, getattr(m, "target_component", None)):
                 return None
-            return CommandRequest(m.command, m.get_srcSystem(), m.get_srcComponent(), self._command(m))
-        if mid == mav.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET:
-            return self._rotor_setpoint(m) if self._for_us(m.target_system, m.target_component) else None
-        if mid == mav.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET:
-            return self._attitude_setpoint(m) if self._for_us(m.target_system, m.target_component) else None
+            command = m.command if mid in (mav.MAVLINK_MSG_ID_COMMAND_LONG, mav.MAVLINK_MSG_ID_COMMAND_INT) else None
+            if needs_signature(mid, command):
+                bad = self._unauthenticated(m, m.get_type() if command is None else f"{m.get_type()} {command}")
+                if bad is not None:
+                    return bad
+            return self._signed_item(m, mid)
         if mid == mav.MAVLINK_MSG_ID_PARAM_REQUEST_LIST:
             return ParamList() if self._for_us(m.target_system, m.target_component) else None
         if mid == mav.MAVLINK_MSG_ID_PARAM_REQUEST_READ:
             if not self._for_us(m.target_system, m.target_component):
                 return None
             return ParamRead(None, m.param_index) if m.param_index >= 0 else ParamRead(_text(m.param_id), -1)
-        if mid == mav.MAVLINK_MSG_ID_PARAM_SET:
-            return ParamSet(_text(m.param_id), float(m.param_value)) if self._for_us(m.target_system, m.target_component) else None
         if mid == mav.MAVLINK_MSG_ID_TIMESYNC:
             return TimesyncRequest(int(m.ts1)) if m.tc1 == 0 else None
         if mid == mav.MAVLINK_MSG_ID_MISSION_REQUEST_LIST:
             if not self._for_us(m.target_system, m.target_component):
                 return None
             return MissionListRequest(m.get_srcSystem(), m.get_srcComponent(), int(getattr(m, "mission_type", 0)))
-        if mid == mav.MAVLINK_MSG_ID_SET_MODE:
-            if not self._for_us(m.target_system):
-                return None
-            c = int(m.custom_mode)
-            return LegacySetMode(flight_mode_from_px4((c >> 16) & 0xFF, (c >> 24) & 0xFF), c)
         return None  # a known message this vehicle has no use for
+
+    def _signed_item(self, m, mid: int) -> Inbound:
+        """A message of SIGNED_MESSAGES for us, authenticated (or no key)."""
+        if mid in (mav.MAVLINK_MSG_ID_COMMAND_LONG, mav.MAVLINK_MSG_ID_COMMAND_INT):
+            return CommandRequest(m.command, m.get_srcSystem(), m.get_srcComponent(), self._command(m))
+        if mid == mav.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET:
+            return self._rotor_setpoint(m)
+        if mid == mav.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET:
+            return self._attitude_setpoint(m)
+        if mid == mav.MAVLINK_MSG_ID_PARAM_SET:
+            return ParamSet(_text(m.param_id), float(m.param_value))
+        if mid == mav.MAVLINK_MSG_ID_SETUP_SIGNING:
+            return SetupSigning(m.get_srcSystem())
+        c = int(m.custom_mode)  # SET_MODE
+        return LegacySetMode(flight_mode_from_px4((c >> 16) & 0xFF, (c >> 24) & 0xFF), c)
 
     def _command(self, m) -> Request:
         c = m.command
@@ -396,165 +481,3 @@ class MavlinkDecoder:
 
 def _text(v) -> str:
     return (v.decode("ascii", "replace") if isinstance(v, (bytes, bytearray)) else str(v)).rstrip("\x00")
-
-
-# ---------------------------------------------------------------- outbound
-@dataclass(frozen=True, slots=True)
-class Snapshot:
-    """What telemetry needs of the vehicle at one physics tick (ENU/FLU, SI)."""
-
-    t_s: float  # simulated time since the epoch
-    unix_time_s: float  # epoch + t_s
-    view: KinematicView
-    rotor_rad_s: np.ndarray
-    armed: bool
-    mode: FlightMode
-    landed: LandedState
-    failsafe: Failsafe
-    home_enu_m: np.ndarray
-    load_permille: int
-    errors: tuple[int, int, int, int]  # comm (malformed), setpoints, unknown msgs, commands/params
-    p4_solve_ms: float = math.nan  # median P4 solve time since the last P4_SOLVE_NAME message; NaN: none
-
-
-class TelemetryEncoder:
-    """Builds and packs outbound messages of the vehicle ``sysid`` (component 1)."""
-
-    def __init__(self, sysid: int, origin: GeoOrigin = DEFAULT_ORIGIN) -> None:
-        self.sysid = sysid
-        self.origin = origin
-        self._mav = mav.MAVLink(None, srcSystem=sysid, srcComponent=COMPONENT_ID)
-        self._streamers = {
-            mav.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
-            mav.MAVLINK_MSG_ID_ATTITUDE: self._attitude,
-            mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: self._attitude_quaternion,
-            mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._local_position,
-            mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._global_position,
-            mav.MAVLINK_MSG_ID_HOME_POSITION: self._home_position,
-            mav.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
-            mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._extended_sys_state,
-            mav.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS: self._actuator_outputs,
-            mav.MAVLINK_MSG_ID_SYSTEM_TIME: self._system_time,
-            mav.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT: self._p4_solve_time,
-            mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
-        }
-
-    def pack(self, msg) -> bytes:
-        buf = bytes(msg.pack(self._mav))
-        self._mav.seq = (self._mav.seq + 1) % 256
-        return buf
-
-    def can_encode(self, msg_id: int) -> bool:
-        return msg_id in self._streamers
-
-    def encode(self, msg_id: int, s: Snapshot) -> bytes:
-        """Encode one state message (``can_encode(msg_id)`` must hold)."""
-        return self.pack(self._streamers[msg_id](s))
-
-    # State messages.
-    def _heartbeat(self, s: Snapshot):
-        base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mav.MAV_MODE_FLAG_SAFETY_ARMED if s.armed else 0)
-        status = mav.MAV_STATE_STANDBY
-        if s.armed:
-            status = mav.MAV_STATE_CRITICAL if s.failsafe is not Failsafe.NONE else mav.MAV_STATE_ACTIVE
-        return mav.MAVLink_heartbeat_message(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, base,
-                                             px4_custom_mode(s.mode), status, 3)
-
-    def _attitude(self, s: Snapshot):
-        roll, pitch, yaw = frames.euler_enu_to_ned(*s.view.euler_rad)
-        w = frames.flu_to_frd(s.view.w_flu_rad_s)
-        return mav.MAVLink_attitude_message(_ms(s.t_s), roll, pitch, yaw, w[0], w[1], w[2])
-
-    def _attitude_quaternion(self, s: Snapshot):
-        q = frames.quat_enu_flu_to_ned_frd(s.view.q_wxyz)
-        w = frames.flu_to_frd(s.view.w_flu_rad_s)
-        return mav.MAVLink_attitude_quaternion_message(_ms(s.t_s), q[0], q[1], q[2], q[3], w[0], w[1], w[2])
-
-    def _local_position(self, s: Snapshot):
-        p, v = frames.enu_to_ned(s.view.p_enu_m), frames.enu_to_ned(s.view.v_enu_m_s)
-        return mav.MAVLink_local_position_ned_message(_ms(s.t_s), p[0], p[1], p[2], v[0], v[1], v[2])
-
-    def _geodetic(self, p_enu_m) -> tuple[int, int, int]:
-        o = self.origin
-        lat, lon, alt = frames.local_ned_to_geodetic(frames.enu_to_ned(p_enu_m), o.lat_deg, o.lon_deg, o.alt_m)
-        return round(lat * 1e7), round(lon * 1e7), round(alt * 1000.0)
-
-    def _global_position(self, s: Snapshot):
-        lat, lon, alt = self._geodetic(s.view.p_enu_m)
-        v = frames.enu_to_ned(s.view.v_enu_m_s)
-        yaw_ned = frames.yaw_enu_to_ned(float(s.view.euler_rad[2]))
-        hdg = round(math.degrees(yaw_ned) * 100.0) % 36000
-        rel_mm = round((s.view.p_enu_m[2] - s.home_enu_m[2]) * 1000.0)
-        return mav.MAVLink_global_position_int_message(_ms(s.t_s), lat, lon, alt, rel_mm, _cm(v[0]), _cm(v[1]),
-                                                       _cm(v[2]), hdg)
-
-    def _home_position(self, s: Snapshot):
-        lat, lon, alt = self._geodetic(s.home_enu_m)
-        h = frames.enu_to_ned(s.home_enu_m)
-        return mav.MAVLink_home_position_message(lat, lon, alt, h[0], h[1], h[2], (1.0, 0.0, 0.0, 0.0),
-                                                 0.0, 0.0, 0.0, _us(s.t_s))
-
-    def _sys_status(self, s: Snapshot):
-        e = [min(int(v), 65535) for v in s.errors]
-        return mav.MAVLink_sys_status_message(_SENSORS, _SENSORS, _SENSORS, min(s.load_permille, 1000),
-                                              16800, -1, 100, 0, e[0], e[1], e[2], e[3], 0)
-
-    def _extended_sys_state(self, s: Snapshot):
-        return mav.MAVLink_extended_sys_state_message(mav.MAV_VTOL_STATE_UNDEFINED, _LANDED_OF[s.landed])
-
-    def _actuator_outputs(self, s: Snapshot):
-        r = [float(v) for v in s.rotor_rad_s] + [0.0] * 28
-        return mav.MAVLink_actuator_output_status_message(_us(s.t_s), 0b1111, r)
-
-    def _system_time(self, s: Snapshot):
-        return mav.MAVLink_system_time_message(round(s.unix_time_s * 1e6), _ms(s.t_s))
-
-    def _p4_solve_time(self, s: Snapshot):
-        return mav.MAVLink_named_value_float_message(_ms(s.t_s), P4_SOLVE_NAME.encode("ascii"), s.p4_solve_ms)
-
-    def _autopilot_version(self, s: Snapshot):
-        major, minor, patch = SOFTWARE_VERSION
-        version = (major << 24) | (minor << 16) | (patch << 8) | 255  # 255: FIRMWARE_VERSION_TYPE_OFFICIAL
-        uid = (0x6D73 << 48) | self.sysid  # "ms" + system id: unique per vehicle of a swarm
-        return mav.MAVLink_autopilot_version_message(CAPABILITIES, version, version, 0, 0, [0] * 8, [0] * 8,
-                                                     [0] * 8, 0, 0, uid, [0] * 18)
-
-    # Replies.
-    def command_ack(self, command: int, result: int, target_sysid: int, target_compid: int) -> bytes:
-        return self.pack(mav.MAVLink_command_ack_message(command, result, 0, 0, target_sysid, target_compid))
-
-    def param_value(self, name: str, value: float, count: int, index: int) -> bytes:
-        return self.pack(mav.MAVLink_param_value_message(name.encode("ascii"), value,
-                                                         mav.MAV_PARAM_TYPE_REAL32, count, index))
-
-    def statustext(self, severity: int, text: str) -> bytes:
-        return self.pack(mav.MAVLink_statustext_message(severity, text[:50].encode("ascii", "replace")))
-
-    def timesync(self, tc1_ns: int, ts1: int) -> bytes:
-        return self.pack(mav.MAVLink_timesync_message(tc1_ns, ts1))
-
-    def mission_count_empty(self, target_sysid: int, target_compid: int, mission_type: int) -> bytes:
-        return self.pack(mav.MAVLink_mission_count_message(target_sysid, target_compid, 0, mission_type))
-
-    def message_interval(self, msg_id: int, interval_us: int) -> bytes:
-        return self.pack(mav.MAVLink_message_interval_message(msg_id, interval_us))
-
-
-STREAMABLE = frozenset({
-    mav.MAVLINK_MSG_ID_HEARTBEAT, mav.MAVLINK_MSG_ID_ATTITUDE, mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
-    mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
-    mav.MAVLINK_MSG_ID_HOME_POSITION, mav.MAVLINK_MSG_ID_SYS_STATUS, mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
-    mav.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS, mav.MAVLINK_MSG_ID_SYSTEM_TIME, mav.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT,
-})
-
-
-def _ms(t_s: float) -> int:
-    return int(round(t_s * 1000.0)) & 0xFFFFFFFF
-
-
-def _us(t_s: float) -> int:
-    return int(round(t_s * 1e6))
-
-
-def _cm(v_m_s: float) -> int:
-    return max(-32768, min(32767, round(float(v_m_s) * 100.0)))

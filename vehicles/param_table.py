@@ -16,8 +16,13 @@ Three groups, each backed by a frozen dataclass, so every change is validated by
 - ``P4_*``: the onboard attitude MPC (:class:`~vehicles.attitude_mpc.AttitudeMpcConfig`),
   built once at start, so settable at start only. Weight triples appear per axis (_R, _P, _Y).
 - ``SIM_SPEEDUP``: the simulation's speed-up (simulated seconds per wall second), writable
-  while running (0 < s <= :data:`MAX_SPEEDUP`); the vehicle process rebases its clock on a
-  change so simulated time stays continuous. Its start value is ``--speedup``.
+  while running (:data:`MIN_SPEEDUP` <= s <= :data:`MAX_SPEEDUP`); the vehicle process
+  rebases its clock on a change so simulated time stays continuous. Its start value is
+  ``--speedup``.
+
+Every parameter has a range (:data:`RANGES`, the table in docs/mavlink.md), checked on every
+write, at start (``--param``) and while running (PARAM_SET), before the records' own checks
+(which relate fields to each other, e.g. the takeoff altitude to its maximum).
 """
 
 from __future__ import annotations
@@ -26,10 +31,11 @@ import math
 from dataclasses import dataclass, fields, replace
 
 from vehicles.attitude_mpc import AttitudeMpcConfig
-from vehicles.autopilot import AutopilotConfig
+from vehicles.autopilot_config import AutopilotConfig
 from vehicles.params import QuadParams
 
-__all__ = ["ParamTable", "RUNTIME_WRITABLE", "MAX_NAME_LEN", "MAX_SPEEDUP", "SPEEDUP_PARAM", "TIMED_PARAM"]
+__all__ = ["ParamTable", "RUNTIME_WRITABLE", "RANGES", "MAX_NAME_LEN", "MIN_SPEEDUP", "MAX_SPEEDUP", "SPEEDUP_PARAM",
+           "TIMED_PARAM"]
 
 MAX_NAME_LEN = 16
 
@@ -58,7 +64,33 @@ RUNTIME_WRITABLE = frozenset({"COM_OF_LOSS_T", "COM_DL_LOSS_T", "MIS_TAKEOFF_ALT
 SPEEDUP_PARAM = "SIM_SPEEDUP"
 TIMED_PARAM = "COM_OF_TIMED"  # timed setpoints (vehicles.autopilot)
 MAX_SPEEDUP = 50.0  # beyond this a 250 Hz plant cannot keep up on one core anyway
+MIN_SPEEDUP = 0.01
 _AXES = ("_R", "_P", "_Y")
+_P4_WEIGHT = (0.0, 1e4)
+
+RANGES: dict[str, tuple[float, float]] = {
+    # the plant (start only): wide enough for any small multirotor, narrow enough to stay a plant
+    "PHY_B_THRUST": (1e-7, 1e-3), "PHY_D_DRAG": (1e-9, 1e-4), "PHY_ARM_M": (0.05, 2.0), "PHY_MASS_KG": (0.1, 20.0),
+    "PHY_IX": (1e-4, 10.0), "PHY_IY": (1e-4, 10.0), "PHY_IZ": (1e-4, 10.0), "PHY_JR": (0.0, 0.01),
+    "PHY_G": (1.0, 30.0), "PHY_OMEGA_MIN": (0.0, 5000.0), "PHY_OMEGA_MAX": (10.0, 5000.0),
+    "PHY_ROTOR_TAU": (0.001, 1.0), "PHY_DRAG_LIN": (0.0, 10.0),
+    # failsafes, takeoff and landing (writable while running)
+    "COM_OF_LOSS_T": (0.05, 10.0), "COM_DL_LOSS_T": (0.5, 300.0), "MIS_TAKEOFF_ALT": (0.1, 1000.0),
+    "AP_TKO_ALT_MAX": (0.1, 1000.0), "AP_TKO_TOL": (0.01, 1.0), "MPC_LAND_SPEED": (0.1, 5.0),
+    "COM_DISARM_LAND": (0.0, 600.0), "AP_IDLE_OMEGA": (0.0, 5000.0), "COM_OF_TIMED": (0.0, 2.0),
+    # the position cascade (start only)
+    "MPC_XY_VEL_MAX": (0.1, 20.0), "MPC_Z_VEL_MAX_UP": (0.1, 10.0), "MPC_Z_VEL_MAX_DN": (0.1, 10.0),
+    "AP_KP_XY": (0.01, 20.0), "AP_KP_Z": (0.01, 20.0), "AP_KV_XY": (0.01, 50.0), "AP_KV_Z": (0.01, 50.0),
+    "AP_KD_XY": (0.0, 20.0), "AP_KD_Z": (0.0, 20.0), "AP_TILT_MAX_RAD": (0.05, 1.5),
+    # P4 (start only)
+    "P4_SAMPLE_S": (0.004, 0.2), "P4_HORIZON": (1.0, 50.0),
+    **{f"P4_{w}{a}": _P4_WEIGHT for w in ("Q", "P", "Q_RATE") for a in _AXES},
+    **{f"P4_R{a}": (1e-6, 1e4) for a in _AXES},
+    "P4_HEADROOM": (0.001, 0.45), "P4_SCHEDULE_TOL": (0.0, 1.0), "P4_EPS_ABS": (1e-9, 0.1),
+    "P4_EPS_REL": (0.0, 0.1), "P4_MAX_ITER": (1.0, 100000.0),
+    SPEEDUP_PARAM: (MIN_SPEEDUP, MAX_SPEEDUP),
+}
+"""Every parameter's [min, max] (inclusive; integers where the parameter is one)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -99,14 +131,17 @@ def _entries() -> tuple[_Entry, ...]:
 
 _ENTRIES = _entries()
 _INDEX = {e.name: i for i, e in enumerate(_ENTRIES)}
+if set(RANGES) != set(_INDEX):  # a programming error: every parameter needs its range
+    raise RuntimeError(f"parameter ranges do not match the table: {sorted(set(RANGES) ^ set(_INDEX))}")
 
 
 class ParamTable:
     """Current parameter values of one vehicle; every change is validated before it is kept."""
 
     def __init__(self, quad: QuadParams, config: AutopilotConfig, speedup: float = 1.0) -> None:
-        if not (isinstance(speedup, (int, float)) and math.isfinite(speedup) and speedup > 0.0):
-            raise ValueError(f"speedup must be a finite number > 0, got {speedup!r}")
+        lo, hi = RANGES[SPEEDUP_PARAM]
+        if not (isinstance(speedup, (int, float)) and lo <= speedup <= hi):
+            raise ValueError(f"speedup must be a number in [{lo:g}, {hi:g}], got {speedup!r}")
         self.quad = quad
         self.config = config
         self.speedup = float(speedup)
@@ -137,9 +172,10 @@ class ParamTable:
             raise ValueError(f"{name} is read-only while running")
         if not isinstance(value, (int, float)) or not math.isfinite(value):
             raise ValueError(f"{name} must be a finite number, got {value!r}")
+        lo, hi = RANGES[name]
+        if not lo <= value <= hi:
+            raise ValueError(f"{name} must be in [{lo:g}, {hi:g}], got {value!r}")
         if e.group == "sim":
-            if not 0.0 < value <= MAX_SPEEDUP:
-                raise ValueError(f"{name} must be in (0, {MAX_SPEEDUP:g}], got {value!r}")
             self.speedup = float(value)
             return
         if e.integer:

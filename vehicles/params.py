@@ -58,7 +58,7 @@ class QuadParams:
         """F_max = 4 b Omega_max^2: the normalisation of MAVLink's thrust field."""
         return 4.0 * self.b_thrust * self.omega_max_rad_s**2
 
-    def with_changes(self, **changes: float) -> "QuadParams":
+    def with_changes(self, **changes: float) -> QuadParams:
         """A copy with some fields changed (validated like a new instance)."""
         return replace(self, **changes)
 

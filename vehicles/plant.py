@@ -29,7 +29,7 @@ class Plant:
 
     @classmethod
     def at_rest(cls, params: QuadParams, model: DynamicsModel, p_enu_m=(0.0, 0.0, 0.0),
-                yaw_rad: float = 0.0) -> "Plant":
+                yaw_rad: float = 0.0) -> Plant:
         return cls(params, model, dynamics.initial_state(model, p_enu_m, yaw_rad),
                    on_ground=p_enu_m[2] <= 0.0)
 

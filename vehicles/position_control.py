@@ -4,7 +4,7 @@ A cascade, as PX4's multicopter position controller: a P loop turns the position
 a velocity setpoint (limited to the configured speeds), a PD loop on velocity turns the
 velocity error into the translational input u_tr (world ENU, eq. (5)). u_tr is clipped to
 the feasible box U_tr of :func:`vehicles.translational.feasible_accel_box` (derived from the
-rotor limits, ERRATA.md item 7), then eq. (21) gives the thrust and roll/pitch that the
+rotor limits, docs/paper.md, item 7), then eq. (21) gives the thrust and roll/pitch that the
 attitude MPC (P4) tracks. The same eq. (21) serves the formation's followers, so the onboard
 hold and the distributed controllers ask P4 for the same kind of reference.
 
@@ -25,8 +25,7 @@ import numpy as np
 
 from vehicles.dynamics import wrench_from_rotor_speeds
 from vehicles.params import QuadParams
-from vehicles.translational import (AccelBox, accel_from_attitude_thrust, attitude_thrust_from_accel,
-                                    feasible_accel_box)
+from vehicles.translational import AccelBox, accel_from_attitude_thrust, attitude_thrust_from_accel, feasible_accel_box
 
 __all__ = ["PositionGains", "PositionCommand", "PositionController"]
 

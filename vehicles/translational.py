@@ -9,8 +9,8 @@ onboard position hold (vehicles/) and the formation controllers (gcs/) use these
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -33,7 +33,7 @@ def accel_from_attitude_thrust(roll_rad: float, pitch_rad: float, yaw_rad: float
     ])
 
 
-def attitude_thrust_from_accel(u_tr_m_s2: Sequence[float], yaw_rad: float,
+def attitude_thrust_from_accel(u_tr_m_s2: Sequence[float] | np.ndarray, yaw_rad: float,
                                p: QuadParams) -> tuple[float, float, float]:
     """Eq. (21) (errata 5): (F_r in N, roll_r, pitch_r) from u_tr and the yaw reference.
 
@@ -56,7 +56,7 @@ class AccelBox:
 
     Every u in the box maps through eq. (21) to a thrust F <= thrust_fraction * F_max and a
     tilt <= tilt_max_rad, so the rotors stay inside [0, Omega_max] with torque to spare for
-    the attitude loop (ERRATA.md, item 7: u_e is 86 % of the limit).
+    the attitude loop (docs/paper.md, item 7: u_e is 86 % of the limit).
     """
 
     horizontal_max_m_s2: float  # |u_px|, |u_py| <= this
@@ -71,14 +71,14 @@ class AccelBox:
     def upper(self) -> np.ndarray:
         return np.array([self.horizontal_max_m_s2, self.horizontal_max_m_s2, self.up_max_m_s2])
 
-    def clip(self, u_tr_m_s2: Sequence[float]) -> np.ndarray:
+    def clip(self, u_tr_m_s2: Sequence[float] | np.ndarray) -> np.ndarray:
         return np.clip(np.asarray(u_tr_m_s2, dtype=float), self.lower, self.upper)
 
 
 def feasible_accel_box(p: QuadParams, *, thrust_fraction: float = 0.97,
                        up_max_m_s2: float = 0.8, down_max_m_s2: float = 4.0,
                        tilt_max_rad: float = math.radians(30.0)) -> AccelBox:
-    """Derive U_tr from the rotor limits (ERRATA.md, 'decisions'): the largest horizontal
+    """Derive U_tr from the rotor limits (docs/paper.md, 'decisions'): the largest horizontal
     bound such that the corner (a_h, a_h, up_max) needs at most ``thrust_fraction`` of F_max
     and the corner (a_h, a_h, -down_max) tilts at most ``tilt_max_rad``.
 

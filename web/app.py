@@ -4,7 +4,7 @@ Threads, and why: Zenoh delivers telemetry on its own threads, and those callbac
 store (the bus keeps the latest message per sysid; ours stamps its wall-clock arrival).
 One render thread wakes at ``rate_hz``, takes a snapshot and draws it inside
 ``server.atomic()`` (one batch of websocket messages per frame), moving every tab's camera
-after the swarm when "Follow swarm" is ticked (``web.camera``). Viser runs GUI callbacks on
+as the panel's Camera choice says (``web.camera``). Viser runs GUI callbacks on
 its thread pool, where commands are sent and their replies awaited. So a slow or stalled
 browser delays only the render thread, never a Zenoh callback and never a controller,
 which lives in another process and publishes whatever the viewer does.
@@ -17,31 +17,56 @@ to what telemetry and the state messages show.
 
 from __future__ import annotations
 
-import argparse
 import logging
-import signal
 import threading
 import time
 from dataclasses import dataclass
+from typing import Any
 
+import numpy as np
 import viser
 
-from gcs.links.bus_config import BusConfig
-import numpy as np
-
-from gcs.links.codec import InfoPattern, StateFull, Telemetry
-from gcs.links.keys import Role
-from gcs.links.zenoh_bus import ZenohBus
-from web.camera import FollowCamera
+from gcs.control.info import InfoPattern
+from gcs.links.wire import StateFull, Telemetry
+from gcs.links.zenoh.bus import ZenohBus
+from gcs.links.zenoh.config import BusConfig
+from gcs.links.zenoh.keys import Role
+from web.camera import CameraMode, SceneCamera
 from web.panel import ControlPanel
 from web.scene import SwarmScene
 
-__all__ = ["Viewer", "ViewerStats", "run", "DEFAULT_CONNECT", "bus_config_from_args"]
+__all__ = ["Viewer", "ViewerConfig", "ViewerStats"]
 
 log = logging.getLogger(__name__)
 
-DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 VIEWER_NODE_ID = 0  # viewers send anonymously (docs/zenoh.md: 0 = an anonymous viewer)
+
+
+@dataclass(frozen=True, slots=True)
+class ViewerConfig:
+    """Where the viewer joins the swarm and where it serves; checked when built."""
+
+    bus: BusConfig
+    port: int = 8080  # HTTP port; 0 picks a free one
+    host: str = "127.0.0.1"
+    rate_hz: float = 25.0  # render frames per second
+    command_timeout_s: float = 2.0  # how long a command waits for the service's reply
+    trail_points: int = 120  # positions kept per vehicle trail
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.bus, BusConfig):
+            raise ValueError(f"bus must be a BusConfig, got {type(self.bus).__name__}")
+        if isinstance(self.port, bool) or not isinstance(self.port, int) or not 0 <= self.port <= 65535:
+            raise ValueError(f"port must be an integer in 0..65535, got {self.port!r}")
+        if not isinstance(self.host, str) or not self.host:
+            raise ValueError(f"host must be a non-empty string, got {self.host!r}")
+        if not 1.0 <= self.rate_hz <= 120.0:
+            raise ValueError(f"rate_hz must be in 1..120, got {self.rate_hz!r}")
+        if not self.command_timeout_s > 0:
+            raise ValueError(f"command_timeout_s must be > 0, got {self.command_timeout_s!r}")
+        if isinstance(self.trail_points, bool) or not isinstance(self.trail_points, int) \
+                or self.trail_points < 2:
+            raise ValueError(f"trail_points must be an integer >= 2, got {self.trail_points!r}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -66,24 +91,18 @@ class ViewerStats:
 class Viewer:
     """A Viser server that shows one swarm and sends its commands.
 
-    ``Viewer(bus_config, port=8080).start()`` returns the URL; ``stop()`` undoes everything.
+    ``Viewer(ViewerConfig(bus_config, port=8080)).start()`` returns the URL; ``stop()``
+    undoes everything.
     ``mavswarm demo`` can start it in-process (it opens its own Zenoh session, so it sees
     exactly what a viewer in another process would) or run ``mavswarm view`` as a subprocess.
     """
 
-    def __init__(self, bus_config: BusConfig, *, port: int = 8080, host: str = "127.0.0.1",
-                 rate_hz: float = 25.0, command_timeout_s: float = 2.0,
-                 trail_points: int = 120) -> None:
-        if not isinstance(bus_config, BusConfig):
-            raise ValueError(f"bus_config must be a BusConfig, got {type(bus_config).__name__}")
-        if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
-            raise ValueError(f"port must be an integer in 0..65535, got {port!r}")
-        if not 1.0 <= rate_hz <= 120.0:
-            raise ValueError(f"rate_hz must be in 1..120, got {rate_hz!r}")
-        if not command_timeout_s > 0:
-            raise ValueError(f"command_timeout_s must be > 0, got {command_timeout_s!r}")
-        self.bus_config, self.host, self._port = bus_config, host, port
-        self.rate_hz, self._timeout_s, self._trail_points = rate_hz, command_timeout_s, trail_points
+    def __init__(self, config: ViewerConfig) -> None:
+        if not isinstance(config, ViewerConfig):
+            raise ValueError(f"config must be a ViewerConfig, got {type(config).__name__}")
+        self.config = config
+        self.bus_config, self.host, self._port = config.bus, config.host, config.port
+        self.rate_hz = config.rate_hz
         self._bus: ZenohBus | None = None
         self._server: viser.ViserServer | None = None
         self._thread: threading.Thread | None = None
@@ -94,7 +113,7 @@ class Viewer:
         self._t0 = 0.0
         self.scene: SwarmScene | None = None
         self.panel: ControlPanel | None = None
-        self.camera: FollowCamera | None = None
+        self.camera: SceneCamera | None = None
 
     # ------------------------------------------------------------ lifecycle
     def start(self) -> str:
@@ -109,10 +128,11 @@ class Viewer:
             self._bus.watch_alive()
             self._server = viser.ViserServer(host=self.host, port=self._port,
                                              label="mavswarm", verbose=False)
-            self.panel = ControlPanel(self._server, self._bus, command_timeout_s=self._timeout_s)
-            self.scene = SwarmScene(self._server, trail_points=self._trail_points,
+            self.panel = ControlPanel(self._server, self._bus,
+                                      command_timeout_s=self.config.command_timeout_s)
+            self.scene = SwarmScene(self._server, trail_points=self.config.trail_points,
                                     on_slot_dropped=self.panel.send_offset)
-            self.camera = FollowCamera(self._server)
+            self.camera = SceneCamera(self._server)
         except BaseException:
             self.stop()
             raise
@@ -139,7 +159,7 @@ class Viewer:
         self.start()
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: Any) -> None:
         self.stop()
 
     @property
@@ -165,6 +185,8 @@ class Viewer:
         """The pattern of the newest state message on the bus (P2 agents publish STATE_FULL,
         P3 agents STATE_LIMITED); None when no agent has published one yet. An agent's
         entry is forgotten when its liveliness token goes (``watch_alive``)."""
+        if self._bus is None:
+            return None
         states = self._bus.latest_states()
         if not states:
             return None
@@ -172,34 +194,40 @@ class Viewer:
         return InfoPattern.FULL if isinstance(newest, StateFull) else InfoPattern.LIMITED
 
     def _render_loop(self) -> None:
+        bus, server = self._bus, self._server
+        scene, panel, camera = self.scene, self.panel, self.camera
+        assert bus is not None and server is not None
+        assert scene is not None and panel is not None and camera is not None
         period = 1.0 / self.rate_hz
         slow_every = max(1, round(self.rate_hz / 5.0))  # trails, labels, plot samples: 5 Hz
-        panel_every = max(1, round(self.rate_hz / 2.0))  # table and plots: 2 Hz
+        panel_every = max(1, round(self.rate_hz / 2.0))  # table and plots: 2 Hz (plots: less, if large)
         last_seq: dict[int, int] = {}
         next_t = last_t = time.monotonic()
         k = 0
         while not self._stop.is_set():
             try:
-                telem = self._bus.latest_telemetry()
+                telem = bus.latest_telemetry()
                 fresh = any(last_seq.get(s) != m.seq for s, m in telem.items())
                 last_seq = {s: m.seq for s, m in telem.items()}
                 slow = k % slow_every == 0
-                self.scene.drag_enabled = bool(self.panel.drag.value)
-                self.camera.enabled = bool(self.panel.follow.value)
+                scene.drag_enabled = bool(panel.drag.value)
+                camera.mode = CameraMode(panel.camera.value)
                 now = time.monotonic()
                 dt, last_t = now - last_t, now
-                status = self._bus.latest_service_status()
-                with self._server.atomic():
-                    self.scene.update(telem, slow=slow, status=status)
+                status = bus.latest_service_status()
+                with server.atomic():
+                    scene.update(telem, slow=slow, status=status, fresh=fresh)
                     if telem:
-                        self.camera.update(np.array([m.p_enu_m for m in telem.values()]), dt)
-                    if slow:
-                        self.panel.observe(telem)
+                        camera.update(np.array([m.p_enu_m for m in telem.values()]),
+                                      scene.reference_points(), dt)
                     if k % panel_every == 0:
-                        alive = any(r is Role.SERVICE for r, _ in self._bus.alive())
-                        self.panel.refresh(telem, dict(self._rx_wall_s), alive, time.monotonic())
-                        self.panel.observe_status(status)
-                        self.panel.observe_info(self.info_flown())
+                        panel.observe_status(status)
+                        panel.observe_info(self.info_flown())
+                    if slow:
+                        panel.observe(telem)
+                    if k % panel_every == 0:
+                        alive = any(r is Role.SERVICE for r, _ in bus.alive())
+                        panel.refresh(telem, dict(self._rx_wall_s), alive, time.monotonic())
                 self._frames += 1
                 self._fresh += fresh
             except Exception:  # keep drawing: one bad frame must not end the viewer
@@ -211,28 +239,3 @@ class Viewer:
                 next_t = time.monotonic()
             elif delay > 0:
                 self._stop.wait(delay)
-
-
-def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
-    connect = tuple(args.zenoh_connect or ())
-    listen = (args.zenoh_listen,) if args.zenoh_listen else ()
-    if not connect and not listen:
-        connect = (DEFAULT_CONNECT,)
-    return BusConfig(swarm=args.swarm, listen=listen, connect=connect)
-
-
-def run(args: argparse.Namespace) -> int:
-    """``mavswarm view``: serve until Ctrl-C or SIGTERM."""
-    viewer = Viewer(bus_config_from_args(args), port=args.port, host=args.host)
-    done = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: done.set())
-    url = viewer.start()
-    print(f"mavswarm view: open {url}", flush=True)
-    try:
-        while not done.wait(0.5):
-            pass
-    except KeyboardInterrupt:
-        pass
-    finally:
-        viewer.stop()
-    return 0

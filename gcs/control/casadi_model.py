@@ -3,24 +3,17 @@
 The equations are NOT re-typed here: :func:`vehicles.dynamics.paper_derivative` is called
 with a casadi math namespace (:data:`CASADI_OPS`) and discretised with
 :func:`vehicles.integrators.rk4_step` (or ``euler_step``, kept only to reproduce the
-paper's eq. (10) and show that it does not settle at T = 0.3 s; ERRATA, "Discretisation").
+paper's eq. (10) and show that it does not settle at T = 0.3 s; docs/paper.md, "Discretisation").
 
 Evaluation speed matters (the leader's target is a sub-millisecond solve), so the functions
-the real-time loop calls every sample can be turned into C with ``Function.generate``,
-compiled once with the system C compiler into a cache directory keyed by the source's hash,
-and loaded back with ``casadi.external``. When no compiler is found, or compiling fails, the
-casadi virtual machine is used instead (same results, slower) and a warning is logged.
+the real-time loop calls every sample are compiled to C once per machine and called through
+casadi's buffer interface (:mod:`vehicles.compiled`; the casadi VM when no compiler is found).
 """
 
 from __future__ import annotations
 
 import enum
-import hashlib
-import logging
-import os
-import shutil
-import subprocess
-import tempfile
+from dataclasses import dataclass
 from types import SimpleNamespace
 
 import casadi as cs
@@ -32,11 +25,9 @@ from vehicles.params import QuadParams
 
 __all__ = [
     "CASADI_OPS", "NX", "NU", "NY", "Discretisation", "discrete_step_function",
-    "compile_functions", "default_cache_dir", "shooting_functions", "BufferedCall",
+    "shooting_functions", "SoftRows",
     "multiple_shooting_nlp",
 ]
-
-_log = logging.getLogger(__name__)
 
 NX, NU, NY = 12, 4, 6  # paper state, rotor speeds, y = [p, euler]
 
@@ -70,116 +61,114 @@ def discrete_step_function(params: QuadParams, sample_s: float, substeps: int,
     return cs.Function("F", [x, u], [xn], ["x", "u"], ["x_next"])
 
 
-def default_cache_dir() -> str:
-    """Where compiled model functions are kept between runs (per user, in the temp dir)."""
-    return os.path.join(tempfile.gettempdir(), f"mavswarm-casadi-{os.getuid()}")
+@dataclass(frozen=True)
+class SoftRows:
+    """P1's soft constraints on the predicted stages 1..N: heights >= ``z_min_m``, |roll| and
+    |pitch| <= ``tilt_max_rad``. Their exact penalty is ``l1 v + l2 v^2 / 2`` on the largest
+    violation ``v`` of each kind (metres, radians)."""
+
+    z_min_m: float
+    tilt_max_rad: float
+    l1: float
+    l2: float
+
+    def rows(self, horizon: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(src, sign, base): soft row r reads ``sign_r * c[src_r] >= base_r`` with
+        ``c = [z_1..z_N, roll_1..roll_N, pitch_1..pitch_N]``: heights, then +-roll, +-pitch."""
+        n = horizon
+        z, r, p = np.arange(n), np.arange(n, 2 * n), np.arange(2 * n, 3 * n)
+        src = np.concatenate([z, r, r, p, p])
+        sign = np.concatenate([np.ones(2 * n), -np.ones(n), np.ones(n), -np.ones(n)])
+        base = np.concatenate([np.full(n, self.z_min_m), np.full(4 * n, -self.tilt_max_rad)])
+        return src, sign, base
+
+    def penalty(self, z, roll, pitch):
+        """The exact penalty, a casadi expression of the stages' values."""
+        vz = cs.fmax(self.z_min_m - cs.mmin(z), 0.0)
+        vt = cs.fmax(cs.mmax(cs.fabs(cs.vertcat(roll, pitch))) - self.tilt_max_rad, 0.0)
+        return self.l1 * (vz + vt) + 0.5 * self.l2 * (vz * vz + vt * vt)
 
 
-def _compile(fn: cs.Function, cache_dir: str, cc: str) -> cs.Function:
-    """C-generate ``fn``, compile it (once per source hash) and load it as an external."""
-    os.makedirs(cache_dir, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=cache_dir) as tmp:
-        c_name = f"{fn.name()}.c"
-        cg = cs.CodeGenerator(c_name, {"with_header": False})
-        cg.add(fn)
-        cwd = os.getcwd()
-        try:
-            os.chdir(tmp)
-            cg.generate()
-        finally:
-            os.chdir(cwd)
-        src_path = os.path.join(tmp, c_name)
-        with open(src_path, "rb") as fh:
-            digest = hashlib.sha256(fh.read()).hexdigest()[:16]
-        so_path = os.path.join(cache_dir, f"{fn.name()}_{digest}.so")
-        if not os.path.exists(so_path):
-            tmp_so = os.path.join(tmp, "out.so")
-            subprocess.run([cc, "-O2", "-fPIC", "-shared", src_path, "-o", tmp_so, "-lm"],
-                           check=True, capture_output=True, timeout=300)
-            os.replace(tmp_so, so_path)  # atomic: concurrent builders never see half a file
-            _log.info("compiled %s into %s", fn.name(), so_path)
-    return cs.external(fn.name(), so_path)
-
-
-def compile_functions(fns: list[cs.Function], *, enabled: bool = True,
-                      cache_dir: str | None = None) -> tuple[list[cs.Function], bool]:
-    """Compiled versions of ``fns`` (or the originals, if compiling is off or impossible).
-
-    Returns the functions and whether they are compiled.
-    """
-    if not enabled:
-        return fns, False
-    cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
-    if cc is None:
-        _log.warning("no C compiler found: the leader MPC uses the casadi VM (slower)")
-        return fns, False
-    try:
-        return [_compile(f, cache_dir or default_cache_dir(), cc) for f in fns], True
-    except (OSError, subprocess.SubprocessError, RuntimeError) as exc:
-        _log.warning("compiling the leader model failed (%s): using the casadi VM", exc)
-        return fns, False
-
-
-def shooting_functions(F: cs.Function, horizon: int, q_diag, p_diag, r_diag,
-                       u_e: float) -> tuple[cs.Function, cs.Function]:
+def shooting_functions(F: cs.Function, horizon: int, q_diag, p_diag, r_diag, u_e: float,
+                       soft: SoftRows, step_scale: float) -> tuple[cs.Function, cs.Function]:
     """Single-shooting functions of the plan ``U`` (rotor speeds, stage-major, 4N long).
 
-    ``lin(x0, U, Yr) -> (ry, Jy, X, Jz)``: weighted output residuals
-    ``ry = [sqrt(Q)(y_1 - yr_1); ...; sqrt(P)(y_N - yr_N)]`` and their Jacobian in U
-    (dense, 6N x 4N), the predicted states ``X`` ((N+1) x 12, row-major flattened) and the
-    Jacobian of the predicted heights z_1..z_N (N x 4N). This is all a Gauss-Newton
-    (RTI/SQP) step needs: the input term of eq. (12) is linear in U and added outside.
+    ``lin(x0, U, Yr) -> (ry, Jy, X, CT, c_lo, merit)``: everything a Gauss-Newton (RTI/SQP)
+    step needs, for its QP in the scaled step ``d = dU / step_scale``: the weighted output
+    residuals ``ry = [sqrt(Q)(y_1 - yr_1); ...; sqrt(P)(y_N - yr_N)]``, their Jacobian in
+    ``d`` (6N x 4N, dense), the predicted states ``X`` ((N+1) x 12, row-major flattened), the
+    soft rows ``C d + s >= c_lo`` linearised (``CT`` is C transposed, so that its
+    column-major buffer is C row by row; rows as :meth:`SoftRows.rows`), and the merit:
+    cost (12) plus the soft rows' exact penalty. The input term of (12) is linear in U and
+    added outside.
 
-    ``rollout(x0, U, Yr) -> (X, cost)``: the prediction and the full cost (12) of a plan.
+    ``rollout(x0, U, Yr) -> (X, cost, merit)``: the prediction, the cost (12) and the merit.
     ``Yr`` is the reference (N+1) x 6 row-major flattened, ``y = [p, euler]``.
     """
     sq = [cs.DM([float(v) ** 0.5 for v in w]) for w in (q_diag, p_diag)]
+    r_u = cs.DM([float(v) for v in r_diag] * horizon)
+    lin = _linearisation(F, horizon, sq, r_u, u_e, soft, step_scale)
     x0 = cs.SX.sym("x0", NX)
     U = cs.SX.sym("U", NU * horizon)
     Yr = cs.SX.sym("Yr", NY * (horizon + 1))
     x = x0
-    xs, res, zs = [x0], [], []
+    xs, res = [x0], []
     for k in range(horizon):
         x = F(x, U[NU * k:NU * (k + 1)])
         xs.append(x)
-        zs.append(x[2])
         w = sq[1] if k == horizon - 1 else sq[0]
         res.append(w * (x[:NY] - Yr[NY * (k + 1):NY * (k + 2)]))
-    ry = cs.vertcat(*res)
-    z = cs.vertcat(*zs)
-    X = cs.vertcat(*xs)
-    lin = cs.Function("leader_lin", [x0, U, Yr],
-                      [ry, cs.densify(cs.jacobian(ry, U)), X, cs.densify(cs.jacobian(z, U))],
-                      ["x0", "U", "Yr"], ["ry", "Jy", "X", "Jz"])
-    e0 = sq[0] * (x0[:NY] - Yr[:NY])
-    du = cs.DM([float(v) for v in r_diag] * horizon) * (U - u_e) ** 2
-    cost = cs.sumsqr(e0) + cs.sumsqr(ry) + cs.sum1(du)
-    rollout = cs.Function("leader_rollout", [x0, U, Yr], [X, cost], ["x0", "U", "Yr"], ["X", "cost"])
+    cost = _cost(x0, U, Yr, cs.vertcat(*res), sq, r_u, u_e)
+    merit = cost + soft.penalty(*(cs.vertcat(*[xk[i] for xk in xs[1:]]) for i in (2, 3, 4)))
+    rollout = cs.Function("leader_rollout", [x0, U, Yr], [cs.vertcat(*xs), cost, merit],
+                          ["x0", "U", "Yr"], ["X", "cost", "merit"])
     return lin, rollout
 
 
-class BufferedCall:
-    """A casadi Function called through its buffer interface on fixed numpy arrays.
+def _cost(x0, U, Yr, ry, sq, r_u, u_e):
+    """Cost (12) from the stage residuals ``ry`` (stages 1..N) and the fixed stage 0."""
+    e0 = sq[0] * (x0[:NY] - Yr[:NY])
+    return cs.sumsqr(e0) + cs.sumsqr(ry) + cs.sum1(r_u * (U - u_e) ** 2)
 
-    ``Function.__call__`` converts every argument and result to ``DM`` and costs ~100 us
-    per call here; the buffer interface reads and writes numpy memory in place (~1 us of
-    overhead), which is what keeps the real-time iteration under a millisecond.
+
+def _linearisation(F: cs.Function, horizon: int, sq: list, r_u, u_e: float, soft: SoftRows,
+                   step_scale: float) -> cs.Function:
+    """``lin`` of :func:`shooting_functions`, condensed stage by stage.
+
+    Each stage's Jacobians ``A_k = dF/dx``, ``B_k = dF/du`` come from one small SX function;
+    the sensitivities of the predicted states to the plan follow by the chain rule,
+    ``S_{k+1} = [A_k S_k, B_k, 0]`` (12 x 4N, causal). Generated C stays small (a stage
+    function called N times plus sparse products), so it compiles in seconds;
+    differentiating the whole rollout at once gives the same numbers but a C file ~15x
+    larger (minutes to compile under load).
     """
-
-    def __init__(self, fn: cs.Function) -> None:
-        self._buf, self._trigger = fn.buffer()
-        self.args = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
-        self.res = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
-        for i, a in enumerate(self.args):
-            self._buf.set_arg(i, memoryview(a))
-        for i, r in enumerate(self.res):
-            self._buf.set_res(i, memoryview(r))
-
-    def __call__(self, *args) -> list:
-        for dst, src in zip(self.args, args):
-            dst[:] = src.reshape(-1)
-        self._trigger()
-        return self.res
+    xs_, us_ = cs.SX.sym("x", NX), cs.SX.sym("u", NU)
+    xn_ = F(xs_, us_)
+    stage = cs.Function("leader_stage_jac", [xs_, us_], [xn_, cs.jacobian(xn_, xs_), cs.jacobian(xn_, us_)])
+    nu = NU * horizon
+    x0, U, Yr = cs.MX.sym("x0", NX), cs.MX.sym("U", nu), cs.MX.sym("Yr", NY * (horizon + 1))
+    x, xs, res = x0, [x0], []
+    S: list[cs.MX] = []
+    for k in range(horizon):
+        x, A, B = stage(x, U[NU * k:NU * (k + 1)])
+        blocks = [cs.mtimes(A, S[-1][:, :NU * k])] if k else []
+        S.append(cs.horzcat(*blocks, B, cs.MX(NX, nu - NU * (k + 1))))
+        xs.append(x)
+        w = sq[1] if k == horizon - 1 else sq[0]
+        res.append(w * (x[:NY] - Yr[NY * (k + 1):NY * (k + 2)]))
+    ry = cs.vertcat(*res)
+    Jy = step_scale * cs.vertcat(*[cs.diag(sq[1] if k == horizon - 1 else sq[0]) @ S[k][:NY, :]
+                                   for k in range(horizon)])
+    c = cs.vertcat(*[cs.vertcat(*[xk[i] for xk in xs[1:]]) for i in (2, 3, 4)])
+    Jc = cs.vertcat(*[cs.vertcat(*[S[k][i, :] for k in range(horizon)]) for i in (2, 3, 4)])
+    src, sign, base = soft.rows(horizon)
+    C = cs.diag(cs.DM(step_scale * sign)) @ Jc[[int(i) for i in src], :]
+    c_lo = cs.DM(base) - cs.DM(sign) * c[[int(i) for i in src]]
+    n = horizon
+    merit = _cost(x0, U, Yr, ry, sq, r_u, u_e) + soft.penalty(c[:n], c[n:2 * n], c[2 * n:])
+    return cs.Function("leader_lin", [x0, U, Yr],
+                       [ry, cs.densify(Jy), cs.vertcat(*xs), cs.densify(C.T), c_lo, merit],
+                       ["x0", "U", "Yr"], ["ry", "Jy", "X", "CT", "c_lo", "merit"])
 
 
 def multiple_shooting_nlp(F: cs.Function, horizon: int, q_diag, p_diag, r_diag,

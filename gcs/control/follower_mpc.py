@@ -1,64 +1,24 @@
-"""The followers' upper layer: distributed MPC on the translational double integrator (P2 / P3).
+"""The followers' upper layer: distributed MPC on the translational motion (P2 / P3).
 
-Follower i predicts its position over N samples of T with the double integrator (6) and
-minimises the paper's cost (15) with the ERRATA sign,
+Follower i minimises the paper's cost (15) with the sign of docs/paper.md over N samples of T,
 
     sum_j sum_{h=1..N-1} ||y_i(h) - y_j^(h) - d_ij||^2_Q + ||y_i(N) - y_j^(N) - d_ij||^2_P
         + sum_{h=0..N-1} ||u_i(h)||^2_R,
 
-(the h = 0 term is fixed by the measured state and dropped), subject to u_i in U_tr =
-``feasible_accel_box(params)``, z >= z_min on the predicted positions and the state set X_tr
-(a per-axis box on the predicted velocities, below). ``d_ij`` is
-follower i's offset from neighbour j: the target is ``p_i = p_j + d_ij`` (see
-``gcs/control/formation.py`` for the sign convention). y_j^ is neighbour j's *assumed*
-trajectory, built from what j published one sample ago (eq. (16)-(17) with ERRATA item 4):
+subject to u_i in U_tr = ``feasible_accel_box(params)``, z >= z_min and a velocity box X_tr
+on its predictions (both relaxed to what is reachable, so the QP is always feasible) and a
+minimum separation from every vehicle it knows of (:mod:`gcs.control.separation`). The
+target is ``p_i = p_j + d_ij`` (``gcs/control/formation.py``). y_j^ is neighbour j's assumed
+trajectory from what j published one sample ago (eq. (16)-(17), docs/paper.md, item 4): under FULL
+(P2) its whole plan, shifted, the last stage repeated; under LIMITED (P3) its first input,
+then zero (the paper's equation, default) or held (:class:`NeighbourPrediction`). Its own
+prediction is the paper's double integrator or, by default, one with the onboard attitude
+loop's lag (:mod:`gcs.control.follower_model`); neighbours are predicted as double integrators.
 
-* FULL (P2): x_j(k-1) and its whole plan U_j*(k-1); start g(x_j(k-1), u_j*(k-1)), then the
-  shifted plan, the last stage repeated.
-* LIMITED (P3): x_j(k-1) and u_j*(k-1) only; after the first step either zero input (the
-  paper's equation) or that input held (the paper's text): :class:`NeighbourPrediction`.
-
-Design choices (where the paper is open):
-
-* Discretisation: the default is the exact zero-order hold, ``p+ = p + T v + T^2/2 u``,
-  ``v+ = v + T u``: the vehicle holds each u_tr for a whole sample, so this is what it does.
-  Eq. (14) (explicit Euler, ``p+ = p + T v``) is selectable; under it u(k) moves no position
-  until k+2, which wastes a sample of the horizon and mispredicts every position by T^2/2 u.
-* Condensed QP: the decision is U = [u_0..u_{N-1}] (3N). Everything is linear in the follower's
-  state and in the neighbours' assumed start states and inputs, so the Hessian and the
-  constraint matrix are constant; each step is a few matvecs + ``update(q, l, u)`` + ``solve()``.
-  One extra variable s, fixed to 1 by its own row and absent from the cost, keeps osqp's adaptive
-  rho from stalling when the optimum is U = 0 (see the constructor).
-* z >= z_min is a HARD constraint on the predicted positions, relaxed to what is reachable:
-  ``z(h) >= min(z_min, zmax(h) - 1 cm)``, where zmax(h) is the height reached with full
-  upward thrust at every step (z is monotone in every u_z, so that plan attains every
-  zmax(h) at once). The QP is therefore always feasible (on the ground, falling, or below
-  ground) and the bound is exact whenever it can be met; no slack variables, no penalty tuning.
-* X_tr (ERRATA: chosen with U_tr from the vehicle's limits) is a box on the predicted
-  velocities, |v_x|, |v_y| <= v_xy_max and |v_z| <= v_z_max, for h = 1..N: a polytope, so it
-  stays linear in U (v_h = v_0 + T sum_{m<h} u_m). Why it is needed: the cost only looks 3 s
-  ahead, and stopping from v at the box's 2.14 m/s^2 takes v / 2.14 s. Without X_tr a follower
-  far from its target (a long chain of a 10-follower V) speeds up to ~18 m/s, cannot see within
-  the horizon that it must brake (~8 s), overshoots by tens of metres, saturates the other way
-  and stays in a +-80 m limit cycle. The defaults keep the stop inside about half the horizon:
-  horizontally 3 m/s stops at 2.14 m/s^2 in 1.4 s over 2.1 m (6.4 m/s would need the whole
-  3 s); vertically the weak direction is braking a descent with u_z <= 0.8 m/s^2, and 1.5 m/s
-  stops in 1.9 s (a climb brakes at 4 m/s^2). Both sit well above the references' speeds
-  (0.35 m/s line, 0.63 m/s spiral and figure eight), so a follower can still catch up.
-  Measured with ``mavswarm simulate`` (line/spiral x full/limited and the 10-follower V):
-  2.5-5 m/s all remove the limit cycle; with fewer overshoots no Example One/Two follower
-  forms later and most form earlier (2.5-3 m/s the most); v_z in 1.0..inf changes little.
-  Set ``math.inf`` to drop a bound. Like z, the bound is relaxed to what is reachable: if the
-  measured speed already exceeds it, v_h's bound is widened to the velocity reached by braking
-  with the full box from v_0 (plus 1 mm/s), so the QP never becomes infeasible and the plan
-  brakes; the z reachability above is computed with the capped upward speed, so both hold.
-* P3's default prediction is ZERO_INPUT (the paper's equation). On Example One the two
-  variants are within a sample or two of each other, but on a graph with mutual
-  follower-follower edges (``v_formation`` with cross links) CONSTANT_INPUT makes the pairs
-  chase each other's held accelerations and the far ranks oscillate without settling, while
-  ZERO_INPUT converges. CONSTANT_INPUT stays selectable.
-* Fallback on a failed solve: the previous good plan shifted by one sample per failure
-  (SHIFTED_PLAN), and after N failures u_tr = 0 (HOVER: hover thrust, level attitude).
+The QP is condensed (U = [u_0..u_{N-1}] plus one separation slack), built once and updated
+every step, on a selectable back-end (:class:`~vehicles.qp_backends.QpBackend`, default
+daqp). A failed solve falls back to the previous plan shifted by one sample per failure
+(SHIFTED_PLAN), after N failures to u_tr = 0 (HOVER). Design notes: ``docs/follower-control.md``.
 """
 
 from __future__ import annotations
@@ -66,21 +26,34 @@ from __future__ import annotations
 import enum
 import logging
 import math
-from dataclasses import dataclass
-from typing import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
-import osqp
-import scipy.sparse as sparse
 
-from vehicles.dynamics import wrench_from_rotor_speeds
-from vehicles.frames import euler_to_quat
+from gcs.control.follower_data import StepData, StepMatrices
+from gcs.control.follower_model import (
+    DEFAULT_ATTITUDE_LAG,
+    AttitudeLag,
+    FollowerFormulation,
+    attitude_setpoint_from_u_tr,
+    leader_translational_plan,
+    neighbour_path_map,
+    prediction_model,
+    stacked_prediction,
+    state_size,
+)
+from gcs.control.info import InfoPattern
+from gcs.control.separation import SeparationConfig, default_d_safe_m, separation_rows
 from vehicles.params import QuadParams
-from vehicles.translational import AccelBox, accel_from_attitude_thrust, attitude_thrust_from_accel, feasible_accel_box
+from vehicles.qp_backends import QpBackend, QpSettings, QpSolution, QpStatus, make_dense_solver
+from vehicles.translational import AccelBox, feasible_accel_box
 
 __all__ = [
     "InfoPattern", "NeighbourPrediction", "Discretisation", "FollowerMpcStatus", "FollowerFallback",
-    "NeighbourData", "FollowerMpcConfig", "FollowerMpcResult", "FollowerMpc",
+    "NeighbourData", "FollowerMpcConfig", "FollowerMpcResult", "FollowerMpc", "FollowerFormulation",
+    "QpBackend", "SeparationConfig",
     "transition_matrices", "assumed_inputs", "assumed_trajectory", "leader_translational_plan",
     "attitude_setpoint_from_u_tr",
 ]
@@ -89,11 +62,8 @@ log = logging.getLogger(__name__)
 
 _Z_MARGIN_M = 0.01  # how far below the reachable height the relaxed z bound sits
 _V_MARGIN_M_S = 1e-3  # how far outside the full-brake velocity a relaxed speed bound sits
-
-
-class InfoPattern(enum.Enum):
-    FULL = "full"  # P2: neighbours share their whole plan
-    LIMITED = "limited"  # P3: neighbours share their first input only
+_BIG = 1e30  # infinity for both back-ends (osqp's OSQP_INFTY)
+DEFAULT_SLOTS = 8  # vehicles per solve the compiled step data takes (neighbours + others to avoid)
 
 
 class NeighbourPrediction(enum.Enum):
@@ -128,16 +98,7 @@ class FollowerFallback(enum.Enum):
     HOVER = "hover"  # u_tr = 0
 
 
-_OSQP_STATUS = {
-    osqp.SolverStatus.OSQP_SOLVED: FollowerMpcStatus.SOLVED,
-    osqp.SolverStatus.OSQP_SOLVED_INACCURATE: FollowerMpcStatus.SOLVED_INACCURATE,
-    osqp.SolverStatus.OSQP_MAX_ITER_REACHED: FollowerMpcStatus.MAX_ITER_REACHED,
-    osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED: FollowerMpcStatus.TIME_LIMIT_REACHED,
-    osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE: FollowerMpcStatus.PRIMAL_INFEASIBLE,
-    osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE: FollowerMpcStatus.PRIMAL_INFEASIBLE,
-    osqp.SolverStatus.OSQP_DUAL_INFEASIBLE: FollowerMpcStatus.DUAL_INFEASIBLE,
-    osqp.SolverStatus.OSQP_DUAL_INFEASIBLE_INACCURATE: FollowerMpcStatus.DUAL_INFEASIBLE,
-}
+_QP_STATUS = {s.value: s for s in FollowerMpcStatus}  # QpStatus value -> ours (the same names)
 
 
 def _array(value: object, shape: tuple[int, ...], what: str) -> np.ndarray:
@@ -168,6 +129,7 @@ class NeighbourData:
     x_tr: np.ndarray
     u_plan: np.ndarray
     t_s: float
+    flat: np.ndarray = field(init=False, repr=False, compare=False)  # [x_tr, u_plan row by row]
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "sysid", _sysid(self.sysid, "NeighbourData.sysid"))
@@ -179,10 +141,13 @@ class NeighbourData:
         object.__setattr__(self, "u_plan", _array(plan, plan.shape, f"NeighbourData({self.sysid}).u_plan"))
         if isinstance(self.t_s, bool) or not isinstance(self.t_s, (int, float)) or not math.isfinite(self.t_s):
             raise ValueError(f"NeighbourData({self.sysid}).t_s must be a finite time, got {self.t_s!r}")
+        flat = np.concatenate((self.x_tr, self.u_plan.ravel()))
+        flat.flags.writeable = False
+        object.__setattr__(self, "flat", flat)
 
     @classmethod
     def publish(cls, sysid: int, x_tr: np.ndarray, plan: np.ndarray, t_s: float,
-                info: InfoPattern) -> "NeighbourData":
+                info: InfoPattern) -> NeighbourData:
         """What an agent sends its dependants: the whole plan for FULL, its first row for LIMITED."""
         plan = np.asarray(plan, dtype=float)
         return cls(sysid, x_tr, plan if info is InfoPattern.FULL else plan.reshape(-1, 3)[:1], t_s)
@@ -200,19 +165,26 @@ class FollowerMpcConfig:
     r: float = 0.1
     prediction: NeighbourPrediction = NeighbourPrediction.ZERO_INPUT  # P3 only; see the module doc
     discretisation: Discretisation = Discretisation.ZERO_ORDER_HOLD
+    formulation: FollowerFormulation = FollowerFormulation.LAG_AWARE
+    lag: AttitudeLag = DEFAULT_ATTITUDE_LAG  # LAG_AWARE only
+    backend: QpBackend = QpBackend.DAQP
+    separation: SeparationConfig = field(default_factory=SeparationConfig)
     z_min_m: float = 0.0
-    v_xy_max_m_s: float = 3.0  # X_tr: |v_x|, |v_y| bound on the predictions (see the module doc)
+    v_xy_max_m_s: float = 3.0  # X_tr: |v_x|, |v_y| bound on the predictions (docs/follower-control.md)
     v_z_max_m_s: float = 1.5  # X_tr: |v_z| bound
     warm_start: bool = True
-    eps_abs: float = 1e-5
+    eps_abs: float = 1e-5  # osqp's tolerances (daqp solves to its own 1e-6 primal tolerance)
     eps_rel: float = 1e-5
     max_iter: int = 4000
 
     def __post_init__(self) -> None:
         for name, kind in (("info", InfoPattern), ("prediction", NeighbourPrediction),
-                           ("discretisation", Discretisation)):
+                           ("discretisation", Discretisation), ("formulation", FollowerFormulation),
+                           ("lag", AttitudeLag), ("backend", QpBackend), ("separation", SeparationConfig)):
             if not isinstance(getattr(self, name), kind):
                 raise ValueError(f"FollowerMpcConfig.{name} must be a {kind.__name__}, got {getattr(self, name)!r}")
+        if self.discretisation is Discretisation.EULER and self.formulation is not FollowerFormulation.PAPER:
+            raise ValueError("FollowerMpcConfig: the Euler discretisation (eq. (14)) needs formulation=paper")
         for name in ("sample_s", "q", "p", "r", "z_min_m", "eps_abs", "eps_rel"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
@@ -233,24 +205,34 @@ class FollowerMpcConfig:
             raise ValueError("FollowerMpcConfig.warm_start must be a bool")
 
 
-@dataclass(frozen=True, slots=True)
-class FollowerMpcResult:
+class FollowerMpcResult(NamedTuple):
     """One solve: the input to apply, the plan to publish, the follower's own prediction.
 
-    Built only by :class:`FollowerMpc` (not re-validated: it sits on the hot path).
+    Built only by :class:`FollowerMpc` (a named tuple, not re-validated: it is made on every
+    step, and a frozen dataclass costs several microseconds to build).
     """
 
     u_tr: np.ndarray  # (3,) m/s^2 ENU: u*(k;k), eq. (19)
     plan: np.ndarray  # (N, 3) U_tr*(k)
-    x_pred: np.ndarray  # (N+1, 6) predicted [p, v], row 0 = the measured state
     status: FollowerMpcStatus
     fallback: FollowerFallback
     iterations: int
-    solver_time_s: float  # osqp info.run_time
+    solver_time_s: float  # the back-end's own solve time
+    separation_slack_m: float = 0.0  # > 0: the separation could not be met by this much (predicted)
+    separation_vehicles: tuple[int, ...] = ()  # the vehicles constrained in this solve
+    pred_x0: np.ndarray | None = None  # the prediction's start and map (x_pred is computed when read)
+    pred_map: np.ndarray | None = None
+
+    @property
+    def x_pred(self) -> np.ndarray:
+        """(N+1, 6) predicted [p, v] under the plan, row 0 = the measured state."""
+        assert self.pred_x0 is not None and self.pred_map is not None
+        full = self.pred_map @ np.concatenate((self.pred_x0, self.plan.ravel()))
+        return full.reshape(self.plan.shape[0] + 1, -1)[:, :6]
 
 
 def transition_matrices(sample_s: float, disc: Discretisation) -> tuple[np.ndarray, np.ndarray]:
-    """(A, B) of x+ = A x + B u for x = [p, v] (6), u (3)."""
+    """(A, B) of the double integrator x+ = A x + B u for x = [p, v] (6), u (3)."""
     t, eye = sample_s, np.eye(3)
     a = np.block([[eye, t * eye], [np.zeros((3, 3)), eye]])
     top = 0.5 * t * t * eye if disc is Discretisation.ZERO_ORDER_HOLD else np.zeros((3, 3))
@@ -293,37 +275,7 @@ def assumed_trajectory(data: NeighbourData, config: FollowerMpcConfig, age_steps
     return np.array(out)
 
 
-def leader_translational_plan(plan_x: np.ndarray, plan_u: np.ndarray,
-                              params: QuadParams) -> tuple[np.ndarray, np.ndarray]:
-    """The leader's P1 plan in the followers' currency: (x_tr (6,), U_tr (N, 3)).
-
-    ``plan_x`` (N+1, 12) is the paper-model state [p, euler, v, rates] over the horizon and
-    ``plan_u`` (N, 4) the rotor speeds; stage h's acceleration is eq. (5) at the attitude of
-    x_h with the thrust of u_h.
-    """
-    px, pu = np.asarray(plan_x, dtype=float), np.asarray(plan_u, dtype=float)
-    if px.ndim != 2 or px.shape[1] != 12 or pu.ndim != 2 or pu.shape[1] != 4 or px.shape[0] != pu.shape[0] + 1:
-        raise ValueError(f"leader_translational_plan needs plan_x (N+1, 12) and plan_u (N, 4), "
-                         f"got {px.shape} and {pu.shape}")
-    if not (np.all(np.isfinite(px)) and np.all(np.isfinite(pu))):
-        raise ValueError("leader_translational_plan: the plan is not finite")
-    u_tr = np.array([accel_from_attitude_thrust(px[h, 3], px[h, 4], px[h, 5],
-                                                float(wrench_from_rotor_speeds(pu[h], params)[0]), params)
-                     for h in range(pu.shape[0])])
-    return np.concatenate([px[0, 0:3], px[0, 6:9]]), u_tr
-
-
-def attitude_setpoint_from_u_tr(u_tr: Sequence[float], yaw_r: float,
-                                params: QuadParams) -> tuple[float, np.ndarray, np.ndarray]:
-    """Eq. (21): (thrust F_r in N, attitude quaternion wxyz ENU/FLU, euler [roll, pitch, yaw])."""
-    u = _array(u_tr, (3,), "u_tr")
-    if not math.isfinite(yaw_r):
-        raise ValueError(f"yaw_r must be finite, got {yaw_r!r}")
-    thrust, roll, pitch = attitude_thrust_from_accel(u, yaw_r, params)
-    return thrust, euler_to_quat(roll, pitch, yaw_r), np.array([roll, pitch, yaw_r])
-
-
-def _validate_offsets(offsets: Mapping[int, Sequence[float]]) -> dict[int, np.ndarray]:
+def _validate_offsets(offsets: Mapping[int, Sequence[float] | np.ndarray]) -> dict[int, np.ndarray]:
     if not isinstance(offsets, Mapping) or len(offsets) == 0:
         raise ValueError("offsets must be a non-empty mapping {neighbour sysid: d_ij}")
     return {_sysid(j, "offset neighbour"): _array(d, (3,), f"offset d_ij for neighbour {j}")
@@ -331,144 +283,300 @@ def _validate_offsets(offsets: Mapping[int, Sequence[float]]) -> dict[int, np.nd
 
 
 class FollowerMpc:
-    """P2/P3 for one follower: osqp problem built once, updated and warm-started every step."""
+    """P2/P3 for one follower: the QP built once, updated and warm-started every step.
 
-    def __init__(self, params: QuadParams, offsets: Mapping[int, Sequence[float]],
-                 config: FollowerMpcConfig = FollowerMpcConfig(), accel_box: AccelBox | None = None) -> None:
+    ``config`` may be replaced live by one that differs in ``info``, ``prediction``, the
+    weights' meaning aside (``set_offsets``) or ``separation``; the formulation, horizon,
+    sample, weights and back-end are built in.
+    """
+
+    def __init__(self, params: QuadParams, offsets: Mapping[int, Sequence[float] | np.ndarray],
+                 config: FollowerMpcConfig = FollowerMpcConfig(), accel_box: AccelBox | None = None, *,
+                 slots: int = DEFAULT_SLOTS, cache_dir: str | None = None) -> None:
+        """``slots``: how many vehicles (neighbours first, then others to avoid) the compiled
+        step data takes per solve; more are range-tested in numpy (slower, the same result).
+        ``cache_dir``: where its compiled function is kept (default: vehicles.compiled's)."""
         if not isinstance(config, FollowerMpcConfig):
             raise ValueError(f"config must be a FollowerMpcConfig, got {type(config).__name__}")
+        if isinstance(slots, bool) or not isinstance(slots, int) or slots < 1:
+            raise ValueError(f"slots must be an int >= 1, got {slots!r}")
         self.params, self.config = params, config
+        self._built = config
         self.box = accel_box if accel_box is not None else feasible_accel_box(params)
-        n = config.horizon
-        self._a, self._b = transition_matrices(config.sample_s, config.discretisation)
-        # x_h = Phi_h x0 + Gamma_h U for h = 0..N.
-        phi = np.zeros((n + 1, 6, 6))
-        gamma = np.zeros((n + 1, 6, 3 * n))
-        phi[0] = np.eye(6)
-        for h in range(n):
-            phi[h + 1] = self._a @ phi[h]
-            gamma[h + 1] = self._a @ gamma[h]
-            gamma[h + 1][:, 3 * h:3 * h + 3] = self._b
-        self._phi, self._gamma = phi.reshape(6 * (n + 1), 6), gamma.reshape(6 * (n + 1), 3 * n)
-        self._sx = phi[1:, 0:3, :].reshape(3 * n, 6)  # positions h = 1..N
+        n, t = config.horizon, config.sample_s
+        self._nx = state_size(config.formulation)
+        euler = config.discretisation is Discretisation.EULER
+        phi, gamma = stacked_prediction(*prediction_model(config.formulation, config.lag, t, euler=euler), n)
+        self._phi, self._gamma = phi.reshape(-1, self._nx), gamma.reshape(-1, 3 * n)
+        self._sx = phi[1:, 0:3, :].reshape(3 * n, self._nx)  # own positions h = 1..N
         self._su = gamma[1:, 0:3, :].reshape(3 * n, 3 * n)
+        self._su3 = self._su.reshape(n, 3, 3 * n)
+        self._a, self._b = transition_matrices(t, config.discretisation)  # neighbours: the double integrator
         self._w = np.repeat(np.r_[np.full(n - 1, config.q), config.p], 3)
         sz, az = phi[1:, 2, :], gamma[1:, 2, :]
-        self._sz = sz
+        sv, av = phi[1:, 3:6, :].reshape(3 * n, self._nx), gamma[1:, 3:6, :].reshape(3 * n, 3 * n)
         self._box_lo, self._box_hi = np.tile(self.box.lower, (n, 1)), np.tile(self.box.upper, (n, 1))
-        # X_tr: v_h = v_0 + Gv U (h = 1..N); the full-box velocity change by h; the speed box.
-        av = gamma[1:, 3:6, :].reshape(3 * n, 3 * n)
-        steps = config.sample_s * np.arange(1, n + 1)[:, None]
-        self._dv_hi = steps * self.box.upper
-        self._dv_lo_margin = steps * self.box.lower + _V_MARGIN_M_S
-        self._dv_hi_margin = self._dv_hi - _V_MARGIN_M_S
-        self._q_ext = np.zeros(3 * n + 1)
-        self._v_max = np.tile([config.v_xy_max_m_s, config.v_xy_max_m_s, config.v_z_max_m_s], (n, 1))
-        # Highest z(h) inside U_tr and X_tr: climb at full u_z up to the (relaxed) speed cap. The cap
-        # never rises with h, so that plan's v(h) - v_0 = min(h T u_z,max, cap(h) - v_0), and
-        # z(h) - (z_0 + h T v_0) = Mz @ (v(1..N) - v_0), exact for either discretisation.
-        t = config.sample_s
+        # X_tr: v_h = Sv x0 + Av U (h = 1..N); the extreme velocity changes inside the box, each
+        # attained by one plan for every h at once (Av >= 0 entrywise: the lag's step response is >= 0).
+        lo, hi = self._box_lo.ravel(), self._box_hi.ravel()
+        avp, avn = np.maximum(av, 0.0), np.minimum(av, 0.0)
+        dv_min, dv_max = (avp @ lo + avn @ hi).reshape(n, 3), (avp @ hi + avn @ lo).reshape(n, 3)
+        v_max = np.minimum(np.tile([config.v_xy_max_m_s, config.v_xy_max_m_s, config.v_z_max_m_s], (n, 1)), _BIG)
+        # Highest z(h) inside U_tr and X_tr (the vertical axis is a double integrator in every
+        # formulation): climb at full u_z up to the (relaxed) speed cap; the cap never rises with
+        # h, so z(h) - (z_0 + h T v_0) = Mz @ (v(1..N) - v_0), exact for either discretisation.
         if config.discretisation is Discretisation.ZERO_ORDER_HOLD:  # p+ = p + T (v + v+) / 2
-            self._z_of_dv = t * (np.tril(np.ones((n, n)), 0) - 0.5 * np.eye(n))
+            z_of_dv = t * (np.tril(np.ones((n, n)), 0) - 0.5 * np.eye(n))
         else:  # p+ = p + T v
-            self._z_of_dv = t * np.tril(np.ones((n, n)), -1)
-        # Rows: U_tr box (3N) | z(h) (N) | v(h) (3N) | the constant s = 1 (1, see below).
-        self._lower = np.r_[np.tile(self.box.lower, n), np.zeros(n), -self._v_max.ravel(), 1.0]
-        self._upper = np.r_[np.tile(self.box.upper, n), np.full(n, np.inf), self._v_max.ravel(), 1.0]
-        self._v_lo_dev = self._lower[4 * n:7 * n].reshape(n, 3)  # views: filled in place each step
-        self._v_hi_dev = self._upper[4 * n:7 * n].reshape(n, 3)
-        # The extra variable s, fixed to 1 and absent from the cost, changes no solution. It keeps
-        # osqp's adaptive rho sane when the optimum is U = 0 with active rows (a target under the
-        # ground, sitting at z = 0): osqp normalises the primal residual by max|A x|, which is then
-        # ~0, drives rho to its 1e6 ceiling and stalls (4000+ iterations); with s, max|A x| >= 1.
-        a_con = sparse.block_diag([sparse.vstack([sparse.eye(3 * n), sparse.csc_matrix(az),
-                                                  sparse.csc_matrix(av)]), sparse.eye(1)], format="csc")
+            z_of_dv = t * np.tril(np.ones((n, n)), -1)
+        sep = config.separation
+        self._n_sep = 2 * sep.max_vehicles * n if sep.enabled else 0
+        self._d_safe = (sep.d_safe_m if sep.d_safe_m is not None else default_d_safe_m(params.arm_m))
+        nz = 3 * n + (1 if sep.enabled else 0)  # [U, separation slack]
+        self._nz = nz
+        # Rows: z(h) (N) | v(h) (3N) | separation (K N).
+        m = 4 * n + self._n_sep
+        self._amat = np.zeros((m, nz))
+        self._amat[0:n, :3 * n], self._amat[n:4 * n, :3 * n] = az, av
+        if sep.enabled:
+            self._amat[4 * n:, 3 * n] = 1.0
+        lower = np.concatenate([np.zeros(n), -v_max.ravel(), np.full(self._n_sep, -_BIG)])
+        upper = np.concatenate([np.full(n, _BIG), v_max.ravel(), np.full(self._n_sep, _BIG)])
+        self._lb = np.concatenate([lo, np.zeros(nz - 3 * n)])
+        self._ub = np.concatenate([hi, np.full(nz - 3 * n, _BIG)])
+        self._mfull = np.hstack([self._phi, self._gamma])  # [x0, U] -> x_0..x_N
+        self._matrices = StepMatrices(
+            self._sx, self._su, sv, sz, 2.0 * self._su.T * self._w, v_max, dv_min + _V_MARGIN_M_S,
+            dv_max - _V_MARGIN_M_S, dv_max[:, 2].copy(), z_of_dv, _Z_MARGIN_M,
+            sep.slack_l1 if sep.enabled else None, self._n_sep, _BIG)
+        self._spec = (config.formulation, config.lag, config.discretisation, n, t, config.q, config.p,
+                      config.v_xy_max_m_s, config.v_z_max_m_s, sep.enabled, sep.slack_l1, sep.max_vehicles,
+                      tuple(self.box.lower), tuple(self.box.upper))
+        self._cache_dir = cache_dir
+        self._data = StepData(self._matrices, slots, self._spec, cache_dir)
+        self._live: FollowerMpcConfig | None = None  # the config whose live numbers the buffers hold
         self._offsets: dict[int, np.ndarray] = {}
         self._apply_offsets(_validate_offsets(offsets))
-        hess = self._hessian()
-        self._p_rows, self._p_cols = np.nonzero(np.triu(np.ones_like(hess)) * (np.abs(hess) > 0))
-        p_upper = sparse.csc_matrix((hess[self._p_rows, self._p_cols], (self._p_rows, self._p_cols)),
-                                    shape=(3 * n + 1, 3 * n + 1))
-        self._p_order = np.lexsort((self._p_rows, self._p_cols))  # CSC order of (row, col) pairs
-        self._solver = osqp.OSQP()
-        self._solver.setup(p_upper, np.zeros(3 * n + 1), a_con, self._lower, self._upper, verbose=False,
-                           eps_abs=config.eps_abs, eps_rel=config.eps_rel, max_iter=config.max_iter,
-                           warm_starting=config.warm_start, polishing=False)
+        q0 = np.zeros(nz)
+        if sep.enabled:
+            q0[3 * n] = sep.slack_l1
+        pattern = np.zeros_like(self._amat, dtype=bool)
+        pattern[4 * n:] = True
+        self._solver = make_dense_solver(config.backend, self._hessian(), q0, self._amat, self._lb, self._ub,
+                                         lower, upper,
+                                         QpSettings(config.eps_abs, config.eps_rel, config.max_iter, config.warm_start),
+                                         a_pattern=pattern | (np.abs(self._amat) > 0))
+        self._data.bind_bounds(self._solver.row_lower, self._solver.row_upper)  # written in place
+        self._rows_active = False  # the separation block of A holds rows
+        self._maps: dict[tuple[int, int], np.ndarray] = {}  # (age, plan rows) -> path map, live config's
         self._last_plan: np.ndarray | None = None
+        self._last_x0: np.ndarray | None = None
+        self._last_applied = np.zeros((n, 3))
         self._failures = 0
 
     # --- the cost's data -------------------------------------------------------------------
     def _apply_offsets(self, offsets: dict[int, np.ndarray]) -> None:
         n_nb = len(offsets)
         g = 2.0 * n_nb * self._su.T * self._w  # 2 n Su^T W
-        d_mean = np.mean(np.array(list(offsets.values())), axis=0)
-        self._g_sx, self._g_su = g @ self._sx, g @ self._su
-        self._q_offset = g @ np.tile(d_mean, self.config.horizon)
+        self._g_su = g @ self._su
+        if n_nb >= self._data.slots:  # every neighbour needs a slot of the compiled step data
+            self._data = StepData(self._matrices, 1 << n_nb.bit_length(), self._spec, self._cache_dir)
+            self._live = None
+            if hasattr(self, "_solver"):
+                self._data.bind_bounds(self._solver.row_lower, self._solver.row_upper)
+        d = self._data
+        d.weights[:] = 0.0
+        d.weights[:n_nb] = 1.0 / n_nb
+        d.par[0:3] = np.mean(np.array(list(offsets.values())), axis=0)
+        d.par[3] = n_nb
         self._offsets = offsets
+        self._neighbour_ids = list(offsets)
 
     def _hessian(self) -> np.ndarray:
-        return self._g_su + 2.0 * self.config.r * np.eye(3 * self.config.horizon)
+        n3 = 3 * self._built.horizon
+        h = np.zeros((self._nz, self._nz))
+        h[:n3, :n3] = self._g_su + 2.0 * self._built.r * np.eye(n3)
+        if self._nz > n3:
+            h[n3, n3] = 2.0 * self._built.separation.slack_l2
+        return h
 
     @property
     def offsets(self) -> dict[int, np.ndarray]:
         return dict(self._offsets)
 
-    def set_offsets(self, offsets: Mapping[int, Sequence[float]]) -> None:
+    @property
+    def d_safe_m(self) -> float:
+        return self._d_safe
+
+    @property
+    def formulation(self) -> FollowerFormulation:
+        return self._built.formulation
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the step data runs as compiled C (else the casadi VM)."""
+        return self._data.compiled
+
+    def set_offsets(self, offsets: Mapping[int, Sequence[float] | np.ndarray]) -> None:
         """Replace the neighbour set and offsets live (validated first; nothing changes on error)."""
         new = _validate_offsets(offsets)
         count_before = len(self._offsets)
         self._apply_offsets(new)
         if len(new) != count_before:  # the Hessian scales with the number of neighbours
-            hess = self._hessian()
-            self._solver.update(Px=hess[self._p_rows, self._p_cols][self._p_order])
+            self._solver.update(h=self._hessian())
         log.info("follower MPC offsets now %s", {j: d.tolist() for j, d in new.items()})
 
     def set_iteration_limit(self, max_iter: int) -> None:
-        """Bound osqp's iterations from now on (e.g. to cap solve time)."""
+        """Bound the back-end's iterations from now on (e.g. to cap solve time)."""
         if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
             raise ValueError(f"max_iter must be an int >= 1, got {max_iter!r}")
-        self._solver.update_settings(max_iter=max_iter)
+        self._solver.set_iteration_limit(max_iter)
 
     # --- one step --------------------------------------------------------------------------
-    def solve(self, x_tr: np.ndarray, neighbours: Mapping[int, NeighbourData],
-              now_s: float | None = None) -> FollowerMpcResult:
+    def _predicted_lag(self) -> np.ndarray:
+        """The lag state now as the last solve predicted it (no measurement given): x_1's."""
+        if self._last_x0 is None:
+            return np.zeros(self._nx - 6)
+        x1 = self._mfull[self._nx:2 * self._nx] @ np.concatenate((self._last_x0, self._last_applied.ravel()))
+        return x1[6:]
+
+    def _path_map(self, age: int, plan_len: int) -> np.ndarray:
+        """The linear map [x_j, plan_j] -> x_j^'s positions at h = 0..N (eq. (16)-(17)) (3N + 3)
+        under the live info pattern and prediction, cached (``self._maps``, by (age, plan rows))."""
+        cfg = self.config
+        m = neighbour_path_map(self._a, self._b, self._built.horizon, age, plan_len, cfg.info is InfoPattern.FULL,
+                               cfg.prediction is NeighbourPrediction.CONSTANT_INPUT)
+        if len(self._maps) > 256:  # ages of stale data: never unbounded
+            self._maps.clear()
+        self._maps[(age, plan_len)] = m
+        return m
+
+    def _path(self, data: NeighbourData, now_s: float | None, out: np.ndarray | None = None) -> np.ndarray:
+        """(3N + 3,): a neighbour's assumed positions at h = 0..N, aged by its stamp (into ``out``)."""
+        age = 1 if now_s is None else max(0, int(round((now_s - data.t_s) / self._built.sample_s)))
+        rows = data.u_plan.shape[0]
+        m = self._maps.get((age, rows))
+        if m is None:
+            m = self._path_map(age, rows)
+        return m.dot(data.flat, out=out)
+
+    def solve(self, x_tr: np.ndarray, neighbours: Mapping[int, NeighbourData], now_s: float | None = None, *,
+              lag_state: np.ndarray | None = None, others: Mapping[int, NeighbourData] | None = None,
+              cooperative: Collection[int] = ()) -> FollowerMpcResult:
         """Solve P2/P3 at the follower's measured x_tr = [p, v] (ENU).
 
         ``neighbours`` must hold every neighbour of the offsets (extra entries are ignored).
         Their data is taken as published one sample ago (the paper's k-1); pass ``now_s`` to
         use each data's stamp instead (age rounded to whole samples, at least 0).
+        ``lag_state``: the measured [a_x, a_x', a_y, a_y'] for the lag-aware formulation
+        (:func:`~gcs.control.follower_model.lag_state`; default: this MPC's own prediction).
+        ``others``: the latest data of any other vehicle to keep d_safe from (the neighbours
+        are kept from in any case; the follower itself must not be among them);
+        ``cooperative``: those of them that avoid too (other followers: each takes half).
         """
-        x0 = np.asarray(x_tr, dtype=float)
-        if x0.shape != (6,) or not np.isfinite(x0).all():
-            raise ValueError(f"x_tr must be a finite (6,) [p, v], got {x_tr!r}")
-        cfg, n = self.config, self.config.horizon
-        x_hat_sum, u_hat_sum = np.zeros(6), np.zeros(3 * n)
-        for j in self._offsets:
+        d = self._data
+        if self.config is not self._live:
+            self._refresh_live()
+        cfg = self.config
+        xt = x_tr if isinstance(x_tr, np.ndarray) else np.asarray(x_tr, dtype=float)
+        x = d.x0
+        if self._nx > 6:
+            lag = self._predicted_lag() if lag_state is None else lag_state
+            if xt.shape != (6,) or getattr(lag, "shape", None) != (self._nx - 6,):
+                raise ValueError(f"x_tr (6,) [p, v] and lag_state ({self._nx - 6},) must be finite, got {x_tr!r}, "
+                                 f"{lag_state!r}")
+            x[6:] = lag
+        elif xt.shape != (6,):
+            raise ValueError(f"x_tr must be (6,) [p, v], got {x_tr!r}")
+        x[:6] = xt
+        paths, maps, t_s = d.paths, self._maps, self._built.sample_s
+        k = 0
+        for j in self._neighbour_ids:
             data = neighbours.get(j)
-            if data is None:
-                raise ValueError(f"no data for neighbour {j} (neighbours of this follower: {list(self._offsets)})")
-            if data.sysid != j:
+            if data is None or data.sysid != j:
+                self._check_state(x, x_tr, lag_state)  # a bad state is named first
+                if data is None:
+                    raise ValueError(f"no data for neighbour {j} (neighbours of this follower: {list(self._offsets)})")
                 raise ValueError(f"data under key {j} is from agent {data.sysid}")
-            age = 1 if now_s is None else max(0, int(round((now_s - data.t_s) / cfg.sample_s)))
-            xh, uh = _start_and_inputs(data, cfg, self._a, self._b, age)
-            x_hat_sum += xh
-            u_hat_sum += uh.ravel()
-        n_nb = len(self._offsets)
-        q = self._g_sx @ (x0 - x_hat_sum / n_nb) - self._g_su @ (u_hat_sum / n_nb) - self._q_offset
-        # X_tr as bounds on v(h) - v_0, widened to full braking when |v_0| is already too high.
-        v0 = x0[3:6]
-        np.maximum(self._v_max - v0, self._dv_lo_margin, out=self._v_hi_dev)
-        np.minimum(-self._v_max - v0, self._dv_hi_margin, out=self._v_lo_dev)
-        dz_top = self._z_of_dv @ np.minimum(self._dv_hi[:, 2], self._v_hi_dev[:, 2])
-        self._lower[3 * n:4 * n] = np.minimum(cfg.z_min_m - self._sz @ x0, dz_top - _Z_MARGIN_M)
-        self._q_ext[:3 * n] = q
-        self._solver.update(q=self._q_ext, l=self._lower, u=self._upper)
-        res = self._solver.solve(raise_error=False)
-        status = _OSQP_STATUS.get(res.info.status_val, FollowerMpcStatus.SOLVER_ERROR)
-        fallback = FollowerFallback.NONE
-        if status.usable and np.isfinite(res.x).all():
-            plan = np.minimum(np.maximum(res.x[:3 * n].reshape(n, 3), self._box_lo), self._box_hi)
+            age = 1 if now_s is None else max(0, int(round((now_s - data.t_s) / t_s)))
+            m = maps.get((age, data.u_plan.shape[0]))
+            if m is None:
+                m = self._path_map(age, data.u_plan.shape[0])
+            m.dot(data.flat, out=paths[k])
+            k += 1
+        ids = self._neighbour_ids
+        extra: list[np.ndarray] = []  # paths beyond the compiled slots
+        if self._n_sep and others:
+            ids = list(ids)
+            max_age, slots, offsets = cfg.separation.max_age_s, d.slots, self._offsets
+            for j, data in others.items():
+                if j in offsets:
+                    continue
+                if now_s is None:
+                    age = 1
+                elif now_s - data.t_s > max_age:
+                    continue
+                else:
+                    age = max(0, int(round((now_s - data.t_s) / t_s)))
+                ids.append(j)
+                m = maps.get((age, data.u_plan.shape[0]))
+                if m is None:
+                    m = self._path_map(age, data.u_plan.shape[0])
+                if k < slots:
+                    m.dot(data.flat, out=paths[k])
+                    k += 1
+                else:
+                    extra.append(m.dot(data.flat))
+        d.par[5] = k
+        d.trigger()  # q, and the row bounds straight into the back-end's arrays
+        if not math.isfinite(d.scalars[0]):  # the sum of x0, q and the bounds (nothing has been sent)
+            self._check_state(x, x_tr, lag_state)
+            raise ValueError(f"follower {list(self._offsets)}: the QP's data overflows (state {x_tr!r})")
+        used: tuple[int, ...] = ()
+        a_new = None
+        if self._n_sep and (d.scalars[1] < self._reach2 or extra or self._rows_active):
+            used, a_new = self._separation(ids, k, extra, cooperative)
+        solver = self._solver
+        solver.update_rows(d.q, a_new)
+        sol = solver.solve()
+        x0 = x.copy()
+        n = self._built.horizon
+        if sol.status is QpStatus.SOLVED:  # the common case, in short (finite data: a finite solution)
+            plan = np.minimum(np.maximum(sol.x[:3 * n].reshape(n, 3), self._box_lo), self._box_hi)
             self._last_plan, self._failures = plan, 0
+            d.last[:] = plan.ravel()
+            self._last_x0, self._last_applied = x0, plan
+            slack = float(sol.x[3 * n]) if self._nz > 3 * n else 0.0
+            return FollowerMpcResult(plan[0], plan, FollowerMpcStatus.SOLVED, FollowerFallback.NONE,
+                                     sol.iterations, sol.solve_time_s, slack if slack > 0.0 else 0.0, used,
+                                     x0, self._mfull)
+        return self._result(sol, x0, used)
+
+    def _check_state(self, x: np.ndarray, x_tr: object, lag_state: object) -> None:
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"x_tr (6,) [p, v] and lag_state ({self._nx - 6},) must be finite, got {x_tr!r}, "
+                             f"{lag_state!r}")
+
+    def _refresh_live(self) -> None:
+        """Take the live numbers of a config replaced live (z_min, the separation's range)."""
+        cfg, old = self.config, self._live
+        if old is None or (old.info, old.prediction) != (cfg.info, cfg.prediction):
+            self._maps.clear()  # the neighbours' path maps depend on both
+        self._data.par[4] = cfg.z_min_m
+        self._reach2 = (self._d_safe + cfg.separation.range_m) ** 2
+        self._live = cfg
+
+    def _result(self, sol: QpSolution, x0: np.ndarray, used: tuple[int, ...]) -> FollowerMpcResult:
+        n = self._built.horizon
+        n3 = 3 * n
+        status = _QP_STATUS[sol.status.value]
+        fallback = FollowerFallback.NONE
+        slack = 0.0
+        if status.usable and math.isfinite(sol.x.sum()):
+            plan = np.minimum(np.maximum(sol.x[:n3].reshape(n, 3), self._box_lo), self._box_hi)
+            self._last_plan, self._failures = plan, 0
+            self._data.last[:] = plan.ravel()
+            slack = float(sol.x[n3]) if self._nz > n3 else 0.0
         else:
             self._failures += 1
             if self._last_plan is not None and self._failures < n:
@@ -477,8 +585,37 @@ class FollowerMpc:
             else:
                 fallback = FollowerFallback.HOVER
                 plan = np.zeros((n, 3))
-            log.warning("follower MPC %s after %d iterations: fallback %s", status.value, res.info.iter,
-                        fallback.value)
-        x_pred = (self._phi @ x0 + self._gamma @ plan.ravel()).reshape(n + 1, 6)
-        return FollowerMpcResult(plan[0].copy(), plan, x_pred, status, fallback, int(res.info.iter),
-                                 float(res.info.run_time))
+            log.warning("follower MPC %s after %d iterations (%s): fallback %s", status.value, sol.iterations,
+                        self._built.backend.value, fallback.value)
+        self._last_x0, self._last_applied = x0, plan
+        return FollowerMpcResult(plan[0], plan, status, fallback, sol.iterations, sol.solve_time_s, max(0.0, slack),
+                                 used, x0, self._mfull)
+
+    def _separation(self, ids: list[int], count: int, extra: list[np.ndarray],
+                    cooperative: Collection[int]) -> tuple[tuple[int, ...], np.ndarray | None]:
+        """Fill the separation rows when a vehicle is in range; returns the vehicles used and
+        the new A (None: unchanged)."""
+        d, n, sep = self._data, self._built.horizon, self.config.separation
+        reach2 = self._reach2
+        near = d.scalars[1] < reach2  # the nearest of the slots in use
+        if extra:
+            gap = np.array(extra).reshape(len(extra), n + 1, 3)[:, 1:] - d.p_lin[1:]
+            near = near or float(np.einsum("vhk,vhk->vh", gap, gap).min()) < reach2
+        rows = None
+        if near:
+            all_paths = list(d.paths[:count].reshape(count, n + 1, 3)) + [p.reshape(n + 1, 3) for p in extra]
+            rows, lower, used = separation_rows(d.p_lin, all_paths, np.array([0.5 if j in cooperative else 1.0
+                                                                             for j in ids]),
+                                                self._su3, d.p_free, self._d_safe, sep)
+            if not used:
+                rows = None
+        if rows is None and not self._rows_active:
+            return (), None
+        block = self._amat[4 * n:]
+        block[:, :-1] = 0.0
+        self._rows_active = rows is not None
+        if rows is None:
+            return (), self._amat
+        block[:rows.shape[0], :-1] = rows
+        d.lower[4 * n:4 * n + rows.shape[0]] = lower
+        return tuple(ids[i] for i in used), self._amat

@@ -5,14 +5,14 @@ SIGN CONVENTION (read this before you set an offset)
 An edge ``(i, j, d_ij)`` means: follower ``i`` keeps ``p_i = p_j + d_ij`` in world ENU metres,
 i.e. ``d_ij`` is where ``i`` sits *as seen from its neighbour j*. The paper's eq. (15) prints
 ``y_i - y_j + d_ij``, which would put its followers 2 m *below* a leader that starts on the
-ground (infeasible with z >= 0); ERRATA.md ('decisions') reads it as ``y_i - y_j - d_ij``.
+ground (infeasible with z >= 0); docs/paper.md ('decisions') reads it as ``y_i - y_j - d_ij``.
 So in Example One ``d_21 = [2, 0, 2]`` puts follower 2 at +2 m east and 2 m *above* the leader.
 
 Agents are MAVLink system ids. The leader (default sysid 1) runs P1 only and has no edges;
 followers run P2/P3 against their neighbours, which may be the leader or other followers.
 Each follower's slot relative to the leader, ``d_i``, is the sum of the offsets along any
 path to the leader; all paths must agree (within ``tolerance_m``) or the formation is
-contradictory and rejected. The formation error DESIGN.md section 7 measures is
+contradictory and rejected. The formation error docs/metrics.md measures is
 ``|p_i - (p_leader + d_i)|``.
 """
 
@@ -20,17 +20,19 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Iterable, Mapping, Sequence
 
 import numpy as np
+
+from vehicles.checks import is_real
 
 __all__ = ["FormationEdge", "Formation", "paper_formation", "formation_from_slots", "v_formation"]
 
 _MAX_SYSID = 255
 
 
-def _vec3(value: Sequence[float], what: str) -> tuple[float, float, float]:
+def _vec3(value: Sequence[float] | np.ndarray, what: str) -> tuple[float, float, float]:
     arr = np.asarray(value, dtype=float)
     if arr.shape != (3,):
         raise ValueError(f"{what} must be a 3-vector (ENU metres), got shape {arr.shape}")
@@ -161,13 +163,57 @@ class Formation:
             raise ValueError(f"Formation: unknown agent {agent}")
         return tuple(e.follower for e in self.edges if e.neighbour == agent)
 
-    def with_offsets(self, follower: int, offsets: Mapping[int, Sequence[float]]) -> "Formation":
+    def with_offsets(self, follower: int, offsets: Mapping[int, Sequence[float] | np.ndarray]) -> Formation:
         """A new formation where ``follower``'s edges are replaced (validated like a new one)."""
         self._check_follower(follower)
         kept = tuple(e for e in self.edges if e.follower != follower)
         new = tuple(FormationEdge(follower, int(j), _vec3(d, f"offset d_{follower}{j}"))
                     for j, d in offsets.items())
         return Formation(self.agents, kept + new, self.leader, self.tolerance_m)
+
+    def without(self, lost: Iterable[int]) -> Formation:
+        """The formation once the agents in ``lost`` are gone (docs/faults.md, "Orphans"): each
+        edge to a lost agent is re-targeted to the nearest agents up the graph that are not lost
+        (found through lost ones only), with the offset that keeps every slot where it was
+        (``d_ik = d_i - d_k``); a follower left with no such agent follows the leader directly.
+        The leader cannot be lost (nothing is up the graph from it)."""
+        gone = {int(a) for a in lost}
+        if self.leader in gone:
+            raise ValueError(f"Formation.without: the leader {self.leader} cannot be re-targeted around")
+        unknown = gone - set(self.agents)
+        if unknown:
+            raise ValueError(f"Formation.without: unknown agent(s) {sorted(unknown)}")
+        if not gone:
+            return self
+        ups: dict[int, list[int]] = {a: [] for a in self.agents}
+        for e in self.edges:
+            ups[e.follower].append(e.neighbour)
+        slots = {a: np.array(s) for a, s in self._slots.items()}
+        edges: list[FormationEdge] = []
+        have: set[tuple[int, int]] = set()
+
+        def add(i: int, k: int) -> None:
+            if (i, k) not in have and i != k:
+                have.add((i, k))
+                edges.append(FormationEdge(i, k, _vec3(slots[i] - slots[k], f"offset d_{i}{k}")))
+
+        for e in self.edges:
+            if e.neighbour not in gone:
+                add(e.follower, e.neighbour)
+                continue
+            seen, frontier, found = {e.neighbour}, [e.neighbour], list[int]()
+            while frontier:
+                nxt: list[int] = []
+                for j in frontier:
+                    for k in ups[j]:
+                        if k in seen or k == e.follower:
+                            continue
+                        seen.add(k)
+                        (nxt if k in gone else found).append(k)
+                frontier = nxt
+            for k in found or [self.leader]:
+                add(e.follower, k)
+        return Formation(self.agents, tuple(edges), self.leader, self.tolerance_m)
 
     def _check_follower(self, follower: int) -> None:
         if follower not in self._slots or follower == self.leader:
@@ -183,7 +229,7 @@ def paper_formation() -> Formation:
     ))
 
 
-def formation_from_slots(slots: Mapping[int, Sequence[float]], links: Iterable[tuple[int, int]],
+def formation_from_slots(slots: Mapping[int, Sequence[float] | np.ndarray], links: Iterable[tuple[int, int]],
                          leader: int = 1) -> Formation:
     """Build a formation from target slots relative to the leader and a list of (i, j) links.
 
@@ -205,34 +251,36 @@ def formation_from_slots(slots: Mapping[int, Sequence[float]], links: Iterable[t
 
 
 def v_formation(n_followers: int = 10, spacing_m: float = 2.0, height_m: float = 2.0,
-                cross_links: bool = True, leader: int = 1) -> Formation:
+                cross_links: bool = True, leader: int = 1, stride: int = 1) -> Formation:
     """A V of followers trailing the leader (toward -y) and above it, with follower chains.
 
     Followers get sysids leader+1 .. leader+n, alternating right/left arms. The r-th follower
     of an arm (r = 1, 2, ...) sits at ``[side * r * spacing, -r * spacing, height]`` from the
     leader (side = +1 east arm, -1 west arm; the V opens toward -y). Rank 1 links to the
-    leader, rank r to rank r-1 of its arm (a follower nearer the leader). With
+    leader, rank r to rank r-1 of its arm (a follower nearer the leader); with ``stride`` s,
+    ranks 1..s link to the leader and rank r to rank r-s (long arms, fewer hops). With
     ``cross_links`` the two followers of the same rank also link to each other (extra
     follower-follower edges, both ways), so the graph is not a tree.
     """
     if isinstance(n_followers, bool) or not isinstance(n_followers, int) or not 1 <= n_followers <= _MAX_SYSID - leader:
         raise ValueError(f"v_formation: n_followers must be an int in 1..{_MAX_SYSID - leader}, got {n_followers!r}")
-    for name, v in (("spacing_m", spacing_m), ("height_m", height_m)):
-        if not (isinstance(v, (int, float)) and math.isfinite(v)):
-            raise ValueError(f"v_formation: {name} must be finite, got {v!r}")
-    if spacing_m <= 0.0:
-        raise ValueError(f"v_formation: spacing_m must be > 0, got {spacing_m}")
+    if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+        raise ValueError(f"v_formation: stride must be an int >= 1, got {stride!r}")
+    if not (is_real(spacing_m) and is_real(height_m) and spacing_m > 0.0):
+        raise ValueError(f"v_formation: need a finite spacing_m > 0 and a finite height_m, got {spacing_m!r}, "
+                         f"{height_m!r}")
     slots: dict[int, tuple[float, float, float]] = {leader: (0.0, 0.0, 0.0)}
     links: list[tuple[int, int]] = []
-    arm_tail = {+1: leader, -1: leader}
+    arms: dict[int, list[int]] = {+1: [], -1: []}  # each arm's followers, rank 1 first
     rank_members: dict[int, list[int]] = {}
     for k in range(n_followers):
         sysid = leader + 1 + k
         side = +1 if k % 2 == 0 else -1
         rank = k // 2 + 1
         slots[sysid] = (side * rank * spacing_m, -rank * spacing_m, height_m)
-        links.append((sysid, arm_tail[side]))
-        arm_tail[side] = sysid
+        arm = arms[side]
+        links.append((sysid, arm[rank - 1 - stride] if rank > stride else leader))
+        arm.append(sysid)
         rank_members.setdefault(rank, []).append(sysid)
     if cross_links:
         for members in rank_members.values():

@@ -2,29 +2,43 @@
 
 Model: the paper's 12-state Newton-Euler model (1)-(4) with the 4 rotor speeds as inputs,
 taken from :func:`vehicles.dynamics.paper_derivative` (never re-typed) and discretised by RK4
-over the sample T (ERRATA, "Discretisation": the paper's explicit Euler (10) at T = 0.3 s
+over the sample T (docs/paper.md, "Discretisation": the paper's explicit Euler (10) at T = 0.3 s
 does not settle; it stays selectable for that comparison only).
 
 Cost (12): sum_{i<N} |y_i - yr_i|_Q^2 + |u_i - u_e|_R^2 + |y_N - yr_N|_P^2 with y = [p, euler],
-Q = P = I6, R = 1e-5 I4 (ERRATA item 2), u_e the hover speed. Constraints: rotor speeds in
-[omega_min, omega_max] (26) and z >= 0 on the predicted positions (X_l of Example One).
+Q = P = I6, R = 1e-5 I4 (docs/paper.md, item 2), u_e the hover speed. Constraints: rotor speeds in
+[omega_min, omega_max] (26), z >= 0 on the predicted positions (X_l of Example One), and
+|roll|, |pitch| <= ``tilt_max_rad`` (25 deg, and never beyond the tilt at which the rotors at
+their limit still carry the weight): without it a leader 10 m from its reference tilted to
+70 deg and dived to the ground, and the linearisation stopped meaning much.
 
 Schemes (:class:`LeaderScheme`):
 
-``RTI_OSQP`` (default, the fastest reliable one)
+``RTI_DAQP`` (default)
     Real-time iteration: one Gauss-Newton SQP step per sample about the shifted previous plan.
     The plan is condensed (single shooting, the 4N rotor speeds are the only unknowns); the
-    residual Jacobians come from a casadi Function C-generated and compiled once, called
-    through its buffer interface; the QP is solved by osqp directly with in-place updates.
-``SQP_OSQP``
+    Jacobians, soft rows and merit come from one casadi Function C-generated and compiled
+    once, called through its buffer interface; the dense QP (42 variables) goes to daqp, a
+    dual active-set solver warm started from the last working set (:mod:`.leader_qp`).
+``RTI_OSQP``
+    The same QP by osqp (ADMM, in-place updates). Kept for comparison: its iterations do not
+    converge on the ill-conditioned QPs of a leader far from its reference or turning its yaw
+    (Hessian condition ~1e5), which is what used to end in HOVER fallbacks.
+``SQP_DAQP`` / ``SQP_OSQP``
     The same Gauss-Newton step iterated to convergence (|du| < ``sqp_tol_rad_s``) or ``max_iter``.
 ``IPOPT`` / ``FATROP``
     Multiple-shooting NLP through casadi ``nlpsol``, solved to optimality (reference solutions).
 
-The height constraint is soft in the osqp schemes (an exact L1 penalty on a slack: equal to the
-hard constraint whenever that is feasible, but a linearised or mismatched prediction, e.g. the
-plant's ground contact that the model lacks, never turns into an infeasible QP and a fallback).
-The NLP schemes keep it hard, as the paper writes it.
+Heights and tilts are soft in the Gauss-Newton schemes (an exact penalty on a slack per
+kind: equal to the hard constraint whenever that is feasible, but a linearised or mismatched
+prediction, e.g. the plant's ground contact that the model lacks, never turns into an
+infeasible QP and a fallback). The NLP schemes keep them hard, as the paper writes z >= 0.
+
+Warm starts: the first solve has no plan to shift and iterates to convergence from hover
+(``prepare`` does it before a run, so that no solve inside the run starts cold). When the
+state has jumped away from the plan (the plant's ground contact levels and stops the
+vehicle, which the model does not know) the shifted plan can be worse than hovering; hover
+is then the guess of the same single warm step (``LeaderMpcResult.reseeded``).
 
 A failed solve never passes silently: the result carries the status and the named fallback
 (the previous plan shifted by one sample, or hover when there is none left).
@@ -32,16 +46,18 @@ A failed solve never passes silently: the result carries the status and the name
 
 from __future__ import annotations
 
-import enum
 import logging
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from gcs.control import leader_backends as _backends
 from gcs.control.casadi_model import NU, NX, NY, Discretisation
+from gcs.control.convergence import CONVERGED_BELOW_M
+from gcs.control.convergence import time_to_converge as time_to_track  # the one definition
+from gcs.control.leader_config import Fallback, LeaderMpcConfig, LeaderMpcStatus, LeaderScheme
 from vehicles.params import QuadParams
+from vehicles.timebase import DT_S
 
 __all__ = ["LeaderScheme", "LeaderMpcStatus", "Fallback", "LeaderMpcConfig", "LeaderMpcResult",
            "LeaderMpc", "Discretisation", "available_schemes", "ClosedLoopRun", "run_closed_loop",
@@ -50,91 +66,10 @@ __all__ = ["LeaderScheme", "LeaderMpcStatus", "Fallback", "LeaderMpcConfig", "Le
 _log = logging.getLogger(__name__)
 
 
-class LeaderScheme(enum.Enum):
-    """How P1 is solved each sample (see the module docstring)."""
-
-    RTI_OSQP = "rti-osqp"  # one Gauss-Newton QP per sample (osqp), compiled Jacobians
-    SQP_OSQP = "sqp-osqp"  # Gauss-Newton SQP to convergence (osqp)
-    IPOPT = "ipopt"  # casadi nlpsol ipopt, multiple shooting
-    FATROP = "fatrop"  # casadi nlpsol fatrop, multiple shooting, structure detected
-
-
-class LeaderMpcStatus(enum.Enum):
-    SOLVED = "solved"  # converged (SQP, NLP) or the RTI step's QP solved
-    NOT_CONVERGED = "not-converged"  # SQP stopped at max_iter; every QP solved, iterate used
-    FAILED = "failed"  # the solver gave up or returned garbage: a fallback was applied
-    INFEASIBLE = "infeasible"  # the solver proved the problem infeasible: a fallback was applied
-
-
-class Fallback(enum.Enum):
-    SHIFTED_PLAN = "shifted-plan"  # the previous plan shifted by one sample (last input repeated)
-    HOVER = "hover"  # u_e on all rotors (no previous plan, or it ran out)
-
 
 def available_schemes() -> tuple[LeaderScheme, ...]:
     """The schemes the installed casadi can run (FATROP needs casadi's fatrop plugin)."""
     return tuple(s for s in LeaderScheme if s is not LeaderScheme.FATROP or _backends.has_fatrop())
-
-
-def _diag(n: int, v: float) -> tuple[float, ...]:
-    return (v,) * n
-
-
-@dataclass(frozen=True)
-class LeaderMpcConfig:
-    """Settings of P1. Defaults are Example One of the paper (with the errata)."""
-
-    sample_s: float = 0.3  # T
-    horizon: int = 10  # N
-    scheme: LeaderScheme = LeaderScheme.RTI_OSQP
-    discretisation: Discretisation = Discretisation.RK4
-    rk4_substeps: int = 1  # integration steps per sample (RK4 or Euler)
-    q_diag: tuple[float, ...] = field(default_factory=lambda: _diag(NY, 1.0))  # Q_l on [p, euler]
-    p_diag: tuple[float, ...] = field(default_factory=lambda: _diag(NY, 1.0))  # P_l (terminal)
-    r_diag: tuple[float, ...] = field(default_factory=lambda: _diag(NU, 1e-5))  # R_l on u - u_e
-    z_min_m: float = 0.0  # X_l: predicted height >= z_min_m
-    z_slack_l1: float = 1e3  # osqp schemes: exact L1 penalty per metre below z_min_m
-    z_slack_l2: float = 1e2  # ... plus a small quadratic term (keeps the QP strictly convex)
-    step_reg: float = 1e-4  # Levenberg-Marquardt damping on the Gauss-Newton step, per (rad/s)^2
-    line_search_steps: int = 8  # osqp schemes: step halvings on the merit (0: always full steps)
-    reinit_ratio: float = 2.0  # restart cold when the shifted plan's merit exceeds this x hover's
-    max_iter: int = 100  # SQP / NLP iterations (RTI does one, except when cold); 0 forces a failure (tests)
-    sqp_tol_rad_s: float = 1e-2  # SQP_OSQP stops when max |du| falls below this
-    qp_eps: float = 1e-4  # osqp eps_abs = eps_rel
-    qp_max_iter: int = 4000  # osqp iterations per QP
-    nlp_tol: float = 1e-6  # ipopt / fatrop tolerance
-    compile_c: bool = True  # C-generate + compile the osqp schemes' functions (falls back to the VM)
-    cache_dir: str | None = None  # where compiled functions are kept (default: a per-user temp dir)
-
-    def __post_init__(self) -> None:
-        if not (math.isfinite(self.sample_s) and self.sample_s > 0.0):
-            raise ValueError(f"LeaderMpcConfig.sample_s must be > 0, got {self.sample_s}")
-        for name in ("horizon", "rk4_substeps", "qp_max_iter"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or v < 1:
-                raise ValueError(f"LeaderMpcConfig.{name} must be an int >= 1, got {v!r}")
-        if not isinstance(self.max_iter, int) or self.max_iter < 0:
-            raise ValueError(f"LeaderMpcConfig.max_iter must be an int >= 0, got {self.max_iter!r}")
-        if not isinstance(self.scheme, LeaderScheme):
-            raise ValueError(f"LeaderMpcConfig.scheme must be a LeaderScheme, got {self.scheme!r}")
-        if not isinstance(self.discretisation, Discretisation):
-            raise ValueError(f"LeaderMpcConfig.discretisation must be a Discretisation, got {self.discretisation!r}")
-        for name, n, strict in (("q_diag", NY, False), ("p_diag", NY, False), ("r_diag", NU, True)):
-            v = getattr(self, name)
-            if len(v) != n or not all(math.isfinite(a) and (a > 0.0 if strict else a >= 0.0) for a in v):
-                raise ValueError(f"LeaderMpcConfig.{name} must be {n} finite weights "
-                                 f"{'> 0' if strict else '>= 0'}, got {v!r}")
-            object.__setattr__(self, name, tuple(float(a) for a in v))
-        if not isinstance(self.line_search_steps, int) or self.line_search_steps < 0:
-            raise ValueError(f"LeaderMpcConfig.line_search_steps must be an int >= 0, got {self.line_search_steps!r}")
-        if not (math.isfinite(self.step_reg) and self.step_reg >= 0.0):
-            raise ValueError(f"LeaderMpcConfig.step_reg must be >= 0, got {self.step_reg}")
-        for name in ("reinit_ratio", "z_slack_l1", "z_slack_l2", "sqp_tol_rad_s", "qp_eps", "nlp_tol"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0.0):
-                raise ValueError(f"LeaderMpcConfig.{name} must be > 0, got {v}")
-        if not math.isfinite(self.z_min_m):
-            raise ValueError(f"LeaderMpcConfig.z_min_m must be finite, got {self.z_min_m}")
 
 
 @dataclass(frozen=True)
@@ -149,7 +84,9 @@ class LeaderMpcResult:
     iterations: int  # SQP / NLP iterations (RTI: 1)
     solver_time_s: float  # as reported by the solver (osqp run_time summed; nlpsol t_wall_total)
     cost: float  # cost (12) of plan_u, evaluated on the nonlinear prediction
-    qp_iterations: int = 0  # osqp ADMM iterations summed (osqp schemes)
+    qp_iterations: int = 0  # QP solver iterations summed (Gauss-Newton schemes)
+    cold: bool = False  # no previous plan: iterated to convergence from hover
+    reseeded: bool = False  # the shifted plan was worse than hovering: one warm step from hover
 
     def __post_init__(self) -> None:
         for name in ("u_rad_s", "plan_u", "plan_x"):
@@ -171,14 +108,20 @@ class LeaderMpc:
         self.u_e_rad_s = params.hover_omega_rad_s
         self._lo, self._hi = params.omega_min_rad_s, params.omega_max_rad_s
         self._model = _backends.LeaderModel(params, config)
-        if config.scheme in (LeaderScheme.RTI_OSQP, LeaderScheme.SQP_OSQP):
-            self._backend = _backends.GaussNewtonOsqp(self._model, config, self.u_e_rad_s,
-                                                      self._lo, self._hi)
+        self._backend: _backends.GaussNewton | _backends.NlpsolBackend
+        if config.scheme.gauss_newton:
+            self._backend = _backends.GaussNewton(self._model, config, self.u_e_rad_s, self._lo, self._hi)
         else:
             self._backend = _backends.NlpsolBackend(self._model, config, self.u_e_rad_s, self._lo,
                                                     self._hi, config.scheme.value)
         self._hover_plan = np.full((config.horizon, NU), self.u_e_rad_s)
         self.reset()
+
+    @property
+    def tilt_max_rad(self) -> float:
+        """P1's limit on the predicted |roll| and |pitch|: the configured one, or less if the
+        rotors at their limit could not carry the weight at that tilt."""
+        return self._model.tilt_max_rad
 
     @property
     def compiled(self) -> bool:
@@ -189,6 +132,16 @@ class LeaderMpc:
         """Forget the previous plan: the next solve starts cold, from hover."""
         self._prev_plan: np.ndarray | None = None
         self._failures = 0
+        self._hold = False
+
+    def prepare(self, x0: np.ndarray, y_ref: np.ndarray) -> LeaderMpcResult:
+        """Warm up before a run: solve the first sample's P1 cold (to convergence, from hover)
+        and keep its plan, unshifted, as the next solve's guess. The run's first ``solve`` at
+        that sample is then an ordinary warm step, and no solve inside the run starts cold."""
+        self.reset()
+        res = self.solve(x0, y_ref)
+        self._hold = res.fallback is None
+        return res
 
     def predict(self, x0: np.ndarray, plan_u: np.ndarray) -> np.ndarray:
         """The prediction model's (N+1, 12) trajectory for ``plan_u`` (N, 4) from ``x0``."""
@@ -207,17 +160,27 @@ class LeaderMpc:
         """Solve P1 from state ``x0`` (12,) for the reference ``y_ref`` (N+1, 6) = [p, euler] at k..k+N."""
         x0 = self._check(x0, (NX,), "x0")
         y_ref = self._check(y_ref, (self.config.horizon + 1, NY), "y_ref")
-        cold = self._prev_plan is None
-        guess = self._hover_plan.copy() if cold else self._shifted()
-        if not cold and (self._model.merit(x0, y_ref, guess)
-                         > self.config.reinit_ratio * self._model.merit(x0, y_ref, self._hover_plan)):
-            # The state jumped away from the plan (e.g. the plant's ground contact stopped the
-            # vehicle): the shifted plan is worse than hovering, so start again from hover.
-            cold, guess = True, self._hover_plan.copy()
-        out = self._backend.solve(x0, y_ref, guess, cold)
+        cold, reseeded = self._prev_plan is None, False
+        if cold:
+            guess = self._hover_plan.copy()
+        elif self._hold and self._prev_plan is not None:
+            guess = self._prev_plan.copy()  # prepare()d at this very sample: nothing to shift
+        else:
+            guess = self._shifted()
+        hold, self._hold = self._hold, False
+        if isinstance(self._backend, _backends.GaussNewton):
+            # The backend replaces a shifted plan worse than hovering by hover (still one warm
+            # RTI step: iterating to convergence inside the run would stall the loop).
+            out = self._backend.solve(x0, y_ref, guess, cold, None if cold or hold else self._hover_plan)
+            reseeded = out.reseeded
+        else:
+            if not cold and not hold and (self._model.merit(x0, y_ref, guess)[0] > self.config.reinit_ratio
+                                          * self._model.merit(x0, y_ref, self._hover_plan)[0] + _backends.RESEED_FLOOR):
+                guess, reseeded = self._hover_plan.copy(), True
+            out = self._backend.solve(x0, y_ref, guess, cold)
         ok = out.status in (LeaderMpcStatus.SOLVED, LeaderMpcStatus.NOT_CONVERGED)
         if ok and out.plan_u is not None and np.all(np.isfinite(out.plan_u)):
-            plan_u, fallback = np.clip(out.plan_u, self._lo, self._hi), None
+            plan_u, fallback = np.minimum(np.maximum(out.plan_u, self._lo), self._hi), None
             self._prev_plan, self._failures = plan_u, 0
             status = out.status
         else:
@@ -231,9 +194,12 @@ class LeaderMpc:
                 self._prev_plan = None
             _log.warning("leader P1 %s (%s): applying fallback %s", status.value,
                          self.config.scheme.name, fallback.name)
-        plan_x, cost = self._model.rollout(x0, plan_u, y_ref)
+        if fallback is None and out.plan_x is not None and out.cost is not None:
+            plan_x, cost = out.plan_x, out.cost  # the backend's prediction of exactly this plan
+        else:
+            plan_x, cost = self._model.rollout(x0, plan_u, y_ref)
         return LeaderMpcResult(plan_u[0].copy(), plan_u, plan_x, status, fallback, out.iterations,
-                               out.solver_time_s, cost, out.qp_iterations)
+                               out.solver_time_s, cost, out.qp_iterations, cold, reseeded)
 
     def _shifted(self) -> np.ndarray:
         assert self._prev_plan is not None
@@ -264,11 +230,16 @@ class ClosedLoopRun:
     iterations: np.ndarray  # (K,)
     fallbacks: int  # solves that needed a fallback
     solve_s: np.ndarray  # (K,) wall time of each solve (empty without a timer)
+    # (K,) thread CPU time of each solve (with a cpu_timer; else empty)
+    solve_cpu_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    cold: int = 0  # solves inside the run that started cold (iterated to convergence)
+    reseeded: int = 0  # solves whose guess was hover, the shifted plan being worse
+    prepare_s: float = 0.0  # wall time of the warm-up (LeaderMpc.prepare) before the run
 
     @property
     def time_to_track_s(self) -> float | None:
-        """First time after which the error stays below 0.1 m to the end (DESIGN.md section 7)."""
-        return time_to_track(self.t_s, self.error_m, 0.1)
+        """First time after which the error stays below 0.1 m to the end (docs/metrics.md)."""
+        return time_to_track(self.t_s, self.error_m, CONVERGED_BELOW_M)
 
     def solve_ms(self) -> dict[str, float]:
         ms = 1e3 * self.solve_s
@@ -277,22 +248,14 @@ class ClosedLoopRun:
         return {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)), "max": float(ms.max())}
 
 
-def time_to_track(t_s: np.ndarray, error_m: np.ndarray, threshold_m: float) -> float | None:
-    """First time after which ``error_m`` stays below ``threshold_m`` (None if it never does)."""
-    above = np.nonzero(np.asarray(error_m) >= threshold_m)[0]
-    if above.size == 0:
-        return 0.0
-    if above[-1] + 1 >= len(t_s):
-        return None
-    return float(t_s[above[-1] + 1])
-
-
 def run_closed_loop(mpc: LeaderMpc, reference, x0: np.ndarray, duration_s: float, *,
-                    plant_dt_s: float = 0.004, timer=None) -> ClosedLoopRun:
-    """Fly the leader: solve P1 each sample, hold u for T on a paper-model ``Plant`` at 1/plant_dt_s.
+                    plant_dt_s: float = DT_S, timer=None, cpu_timer=None) -> ClosedLoopRun:
+    """Fly the leader: warm up (``prepare``), then solve P1 each sample, hold u for T on a
+    paper-model ``Plant`` at 1/plant_dt_s.
 
     ``reference`` needs ``stacked(t0_s, sample_s, horizon) -> (N+1, 6)`` and ``sample(t_s).p_enu_m`` (see
-    :mod:`gcs.control.references`); ``timer`` (e.g. ``time.perf_counter``) times each solve.
+    :mod:`gcs.control.references`); ``timer`` (e.g. ``time.perf_counter``) times each solve,
+    ``cpu_timer`` (e.g. ``time.thread_time``) too: what it costs whatever else the machine runs.
     """
     from vehicles.dynamics import DynamicsModel
     from vehicles.plant import Plant
@@ -304,14 +267,20 @@ def run_closed_loop(mpc: LeaderMpc, reference, x0: np.ndarray, duration_s: float
     x0 = LeaderMpc._check(x0, (NX,), "x0")
     plant = Plant(mpc.params, DynamicsModel.PAPER, x0.copy(), on_ground=x0[2] <= 0.0)
     k_max = int(round(duration_s / cfg.sample_s))
-    t, err, us, its, walls = [], [], [], [], []
-    z_min, fallbacks = float(x0[2]), 0
+    t, err, us, its, walls, cpus = [], [], [], [], [], []
+    z_min, fallbacks, cold, reseeded = float(x0[2]), 0, 0, 0
+    t0 = timer() if timer else 0.0
+    mpc.prepare(plant.x, reference.stacked(0.0, cfg.sample_s, cfg.horizon))
+    prepare_s = timer() - t0 if timer else 0.0
     for k in range(k_max):
         y_ref = reference.stacked(k * cfg.sample_s, cfg.sample_s, cfg.horizon)
+        c0 = cpu_timer() if cpu_timer else 0.0
         t0 = timer() if timer else 0.0
         res = mpc.solve(plant.x, y_ref)
         if timer:
             walls.append(timer() - t0)
+        if cpu_timer:
+            cpus.append(cpu_timer() - c0)
         for _ in range(substeps):
             plant.step(res.u_rad_s, plant_dt_s)
             z_min = min(z_min, float(plant.x[2]))
@@ -322,13 +291,15 @@ def run_closed_loop(mpc: LeaderMpc, reference, x0: np.ndarray, duration_s: float
         us.append(res.u_rad_s)
         its.append(res.iterations)
         fallbacks += res.fallback is not None
+        cold += res.cold
+        reseeded += res.reseeded
     return ClosedLoopRun(cfg.scheme, np.array(t), np.array(err), np.array(us).reshape(-1, NU), z_min,
-                         np.array(its), fallbacks, np.array(walls))
+                         np.array(its), fallbacks, np.array(walls), np.array(cpus), cold, reseeded, prepare_s)
 
 
 def benchmark_schemes(params: QuadParams, timer, reference, x0: np.ndarray, *,
                       duration_s: float = 30.0, schemes: tuple[LeaderScheme, ...] | None = None,
-                      base: LeaderMpcConfig = LeaderMpcConfig()) -> dict[LeaderScheme, ClosedLoopRun]:
+                      base: LeaderMpcConfig = LeaderMpcConfig(), cpu_timer=None) -> dict[LeaderScheme, ClosedLoopRun]:
     """One closed-loop run per scheme (default: every available one), each solve timed by ``timer``.
 
     For ``mavswarm bench``: ``benchmark_schemes(PAPER_QUAD, time.perf_counter, LineReference(),
@@ -340,5 +311,5 @@ def benchmark_schemes(params: QuadParams, timer, reference, x0: np.ndarray, *,
     out = {}
     for scheme in schemes or available_schemes():
         mpc = LeaderMpc(params, replace(base, scheme=scheme))
-        out[scheme] = run_closed_loop(mpc, reference, x0, duration_s, timer=timer)
+        out[scheme] = run_closed_loop(mpc, reference, x0, duration_s, timer=timer, cpu_timer=cpu_timer)
     return out

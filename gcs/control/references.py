@@ -15,8 +15,8 @@ and eq. (28).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -24,7 +24,7 @@ __all__ = ["RefSample", "Reference", "LineReference", "SpiralReference", "HoverR
            "FigureEightReference", "WaypointReference"]
 
 
-def _vec3(value: Sequence[float], what: str) -> tuple[float, float, float]:
+def _vec3(value: Sequence[float] | np.ndarray, what: str) -> tuple[float, float, float]:
     arr = np.asarray(value, dtype=float)
     if arr.shape != (3,) or not np.all(np.isfinite(arr)):
         raise ValueError(f"{what} must be a finite 3-vector, got {value!r}")
@@ -60,12 +60,16 @@ class RefSample:
 
 
 class Reference:
-    """Base of all references: subclasses implement :meth:`sample`."""
+    """Base of all references: subclasses implement :meth:`_eval` (position, velocity, Euler
+    angles at already validated times)."""
 
     __slots__ = ()
 
-    def sample(self, t_s: float | np.ndarray) -> RefSample:  # pragma: no cover - abstract
+    def _eval(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # pragma: no cover
         raise NotImplementedError
+
+    def sample(self, t_s: float | np.ndarray) -> RefSample:
+        return RefSample(*self._eval(_times(t_s)))
 
     def stacked(self, t0_s: float, sample_s: float, horizon: int) -> np.ndarray:
         """``(horizon + 1, 6)``: ``[p_enu_m, euler_rad]`` at ``t0 + h * sample_s``, h = 0..horizon."""
@@ -73,8 +77,8 @@ class Reference:
         _finite("sample_s", sample_s, positive=True)
         if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
             raise ValueError(f"horizon must be an int >= 1, got {horizon!r}")
-        s = self.sample(t0_s + sample_s * np.arange(horizon + 1))
-        return np.concatenate([s.p_enu_m, s.euler_rad], axis=-1)
+        p, _v, euler = self._eval(t0_s + sample_s * np.arange(horizon + 1))
+        return np.concatenate([p, euler], axis=-1)
 
 
 def _constant_attitude(t: np.ndarray, yaw_rad: float, yaw_rate_rad_s: float = 0.0) -> np.ndarray:
@@ -96,11 +100,10 @@ class LineReference(Reference):
         object.__setattr__(self, "start_enu_m", _vec3(self.start_enu_m, "LineReference.start_enu_m"))
         _finite("LineReference.yaw_rad", self.yaw_rad)
 
-    def sample(self, t_s: float | np.ndarray) -> RefSample:
-        t = _times(t_s)
+    def _eval(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         v = np.broadcast_to(np.array(self.velocity_enu_m_s), t.shape + (3,)).copy()
         p = np.array(self.start_enu_m) + t[..., None] * np.array(self.velocity_enu_m_s)
-        return RefSample(p, v, _constant_attitude(t, self.yaw_rad))
+        return p, v, _constant_attitude(t, self.yaw_rad)
 
 
 @dataclass(frozen=True, slots=True)
@@ -123,13 +126,12 @@ class SpiralReference(Reference):
             _finite(f"SpiralReference.{name}", getattr(self, name))
         object.__setattr__(self, "center_enu_m", _vec3(self.center_enu_m, "SpiralReference.center_enu_m"))
 
-    def sample(self, t_s: float | np.ndarray) -> RefSample:
-        t = _times(t_s)
+    def _eval(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         a = self.angular_rate_rad_s * t
         r, w = self.radius_m, self.angular_rate_rad_s
         p = np.stack([r * np.cos(a), r * np.sin(a), self.climb_m_s * t], axis=-1) + np.array(self.center_enu_m)
         v = np.stack([-r * w * np.sin(a), r * w * np.cos(a), np.full_like(t, self.climb_m_s)], axis=-1)
-        return RefSample(p, v, _constant_attitude(t, self.yaw0_rad, self.yaw_rate_rad_s))
+        return p, v, _constant_attitude(t, self.yaw0_rad, self.yaw_rate_rad_s)
 
 
 @dataclass(frozen=True, slots=True)
@@ -143,10 +145,9 @@ class HoverReference(Reference):
         object.__setattr__(self, "p_enu_m", _vec3(self.p_enu_m, "HoverReference.p_enu_m"))
         _finite("HoverReference.yaw_rad", self.yaw_rad)
 
-    def sample(self, t_s: float | np.ndarray) -> RefSample:
-        t = _times(t_s)
+    def _eval(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         p = np.broadcast_to(np.array(self.p_enu_m), t.shape + (3,)).copy()
-        return RefSample(p, np.zeros(t.shape + (3,)), _constant_attitude(t, self.yaw_rad))
+        return p, np.zeros(t.shape + (3,)), _constant_attitude(t, self.yaw_rad)
 
 
 @dataclass(frozen=True, slots=True)
@@ -168,14 +169,13 @@ class FigureEightReference(Reference):
         _finite("FigureEightReference.period_s", self.period_s, positive=True)
         _finite("FigureEightReference.yaw_rad", self.yaw_rad)
 
-    def sample(self, t_s: float | np.ndarray) -> RefSample:
-        t = _times(t_s)
+    def _eval(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         w = 2.0 * math.pi / self.period_s
         s, c = np.sin(w * t), np.cos(w * t)
         a, b = self.half_width_m, self.half_height_m
         p = np.stack([a * s, b * s * c, np.zeros_like(t)], axis=-1) + np.array(self.center_enu_m)
         v = np.stack([a * w * c, b * w * (c * c - s * s), np.zeros_like(t)], axis=-1)
-        return RefSample(p, v, _constant_attitude(t, self.yaw_rad))
+        return p, v, _constant_attitude(t, self.yaw_rad)
 
 
 @dataclass(frozen=True, slots=True)
@@ -203,8 +203,7 @@ class WaypointReference(Reference):
         object.__setattr__(self, "points_enu_m", pts)
         _finite("WaypointReference.yaw_rad", self.yaw_rad)
 
-    def sample(self, t_s: float | np.ndarray) -> RefSample:
-        t = _times(t_s)
+    def _eval(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         times = np.array(self.times_s)
         pts = np.array(self.points_enu_m)
         seg = np.clip(np.searchsorted(times, t, side="right") - 1, 0, times.size - 2)
@@ -214,4 +213,4 @@ class WaypointReference(Reference):
         p = pts[seg] + slope * (tc - times[seg])[..., None]
         inside = ((t >= times[0]) & (t < times[-1]))[..., None]
         v = np.where(inside, slope, 0.0)
-        return RefSample(p, v, _constant_attitude(t, self.yaw_rad))
+        return p, v, _constant_attitude(t, self.yaw_rad)

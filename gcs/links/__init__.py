@@ -1,1 +1,2 @@
-"""Edges of the service: MAVLink to each vehicle, Zenoh between agents and viewers."""
+"""Edges of the service: ``mavlink`` (to each vehicle), ``zenoh`` (between agents and
+viewers) and ``wire`` (the binary payloads the bus carries)."""

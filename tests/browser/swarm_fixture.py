@@ -9,8 +9,14 @@ status (``ServiceStatus``: phase, info pattern, speed-up, scenario ``SCENARIO``,
 with a follower-follower edge, follower 3 reading follower 2 as well as the leader) at
 start, on every change and at 1 Hz, as the formation service does.
 
+After LAND the vehicles touch down at once and, a second later, disarm and report
+ON_GROUND, as the vehicles' autopilot does; the status keeps saying LANDING, and follower 3
+reports NEIGHBOUR_STALE from LAND on (the formation service lags and keeps a follower's
+failsafe like that: what the viewer must not show as current). A refusal names the command
+first, as the service's do ("RESUME refused in phase IDLE (allowed in HELD)").
+
 Run as a process (for the benchmark): ``python tests/browser/swarm_fixture.py --listen
-tcp/127.0.0.1:7460 --vehicles 50 --rate-hz 20``.
+tcp/127.0.0.1:7460 --vehicles 50 --rate-hz 20 [--fly]``.
 """
 
 from __future__ import annotations
@@ -25,12 +31,13 @@ from pathlib import Path
 if __package__ in (None, ""):  # run as a script: make the repo importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from gcs.links.bus_config import BusConfig  # noqa: E402
-from gcs.links.codec import Failsafe, InfoPattern, Telemetry, WireMode  # noqa: E402
-from gcs.links.command_codec import Command, CommandCode, ReplyStatus  # noqa: E402
-from gcs.links.keys import Role  # noqa: E402
-from gcs.links.status_codec import ServicePhase, make_status  # noqa: E402
-from gcs.links.zenoh_bus import ZenohBus  # noqa: E402
+from gcs.control.info import InfoPattern
+from gcs.links.wire import Failsafe, Telemetry, WireMode
+from gcs.links.wire.command import Command, CommandCode, ReplyStatus
+from gcs.links.wire.status import ServicePhase, make_status
+from gcs.links.zenoh.bus import ZenohBus
+from gcs.links.zenoh.config import BusConfig
+from gcs.links.zenoh.keys import Role
 
 __all__ = ["SwarmFixture", "MAX_OFFSET_M", "SCENARIO", "SPEEDUP"]
 
@@ -64,6 +71,7 @@ class SwarmFixture:
         self.mode = WireMode.ON_GROUND
         self.alt_m = 0.0
         self.moving = False
+        self.landed_at: float | None = None  # monotonic time of LAND
         self.phase = 0.0
         self.service_phase = ServicePhase.IDLE
         self.info = InfoPattern.FULL
@@ -110,6 +118,7 @@ class SwarmFixture:
                 return ok, f"info pattern {cmd.info.name}"
             if c is CommandCode.ARM_ALL:
                 self.armed = True
+                self.service_phase = ServicePhase.IDLE  # past any landing
                 return ok, f"{self.n} vehicles armed"
             if c is CommandCode.TAKEOFF:
                 if not self.armed:
@@ -126,15 +135,19 @@ class SwarmFixture:
                 self.mode, self.moving = WireMode.HOLD, False
                 return ok, "holding"
             if c is CommandCode.RESUME:
+                if self.mode is not WireMode.HOLD:
+                    return refused, f"RESUME refused in phase {self.service_phase.name} (allowed in HELD)"
                 self.mode, self.moving = WireMode.OFFBOARD, True
                 return ok, "resumed"
             if c is CommandCode.LAND:
                 self.mode, self.moving, self.alt_m = WireMode.LAND, False, 0.0
+                self.landed_at = time.monotonic()
                 return ok, "landing"
             if c is CommandCode.DISARM:
                 if self.alt_m > 0.0:
                     return refused, "cannot disarm in the air: land first"
                 self.armed, self.mode = False, WireMode.ON_GROUND
+                self.service_phase = ServicePhase.IDLE  # past the landing
                 return ok, "disarmed"
             if c is CommandCode.SET_OFFSET:
                 if cmd.target_sysid not in self.offsets:
@@ -160,6 +173,8 @@ class SwarmFixture:
             with self._lock:
                 if self.moving:
                     self.phase += 0.3 * period
+                if self.landed_at is not None and time.monotonic() - self.landed_at > 1.0:
+                    self.armed, self.mode, self.landed_at = False, WireMode.ON_GROUND, None
                 msgs = self._telemetry(t)
                 status = self._status_due(t)
             for m in msgs:
@@ -171,8 +186,9 @@ class SwarmFixture:
 
     def _status_due(self, t_s: float):
         """The status to put now (a change, or 1 s since the last), else None. Lock held."""
-        if self.mode is WireMode.LAND:
-            ph = ServicePhase.LANDING
+        if self.mode is WireMode.LAND or (self.mode is WireMode.ON_GROUND and self.service_phase
+                                          is ServicePhase.LANDING):
+            ph = ServicePhase.LANDING  # the service's status lags the touch-down
         elif self.mode is WireMode.HOLD:
             ph = ServicePhase.HELD
         else:
@@ -196,11 +212,15 @@ class SwarmFixture:
         for i in range(1, self.n + 1):
             off = (0.0, 0.0, 0.0) if i == 1 else self.offsets[i]
             target = tuple(a + b for a, b in zip(lead, off))
-            p = target if i == 1 else tuple(a + 0.05 * math.sin(t_s + i) for a in target)
+            wobble = 0.05 * math.sin(t_s + i)  # in the air only: on the ground z stays 0
+            p = target if i == 1 else (target[0] + wobble, target[1] + wobble,
+                                       target[2] + (wobble if self.alt_m > 0 else 0.0))
             err = math.dist(p, target)
             out.append(Telemetry(
                 sysid=i, seq=0, t_sim_s=t_s, role=Role.LEADER if i == 1 else Role.FOLLOWER,
-                mode=self.mode, armed=self.armed, failsafe=Failsafe.NONE, p_enu_m=p, q_wxyz=q,
+                mode=self.mode, armed=self.armed, p_enu_m=p, q_wxyz=q,
+                failsafe=Failsafe.NEIGHBOUR_STALE if i == 3 and self.service_phase is ServicePhase.LANDING
+                else Failsafe.NONE,
                 v_enu_m_s=(0.0, 0.0, 0.0), rotor_rad_s=(w + 5 * i, w, max(0.0, w - 3), w + 1),
                 solve_time_s=0.001 * i, error_m=err, target_enu_m=target))
         return out
@@ -212,8 +232,12 @@ def main() -> int:
     ap.add_argument("--swarm", default="default")
     ap.add_argument("--vehicles", type=int, default=3)
     ap.add_argument("--rate-hz", type=float, default=20.0)
+    ap.add_argument("--fly", action="store_true", help="start armed and flying (as after ARM_ALL, START)")
     a = ap.parse_args()
-    fx = SwarmFixture(BusConfig(swarm=a.swarm, listen=(a.listen,)), a.vehicles, a.rate_hz).start()
+    fx = SwarmFixture(BusConfig(swarm=a.swarm, listen=(a.listen,)), a.vehicles, a.rate_hz)
+    if a.fly:
+        fx.armed, fx.mode, fx.moving, fx.alt_m = True, WireMode.OFFBOARD, True, 2.0
+    fx.start()
     print("ready", flush=True)
     try:
         threading.Event().wait()

@@ -18,20 +18,24 @@ from pathlib import Path
 
 import pytest
 
-from gcs.links.bus_config import BusConfig
-from gcs.links.codec import WireMode
-from gcs.links.command_codec import CommandCode
-from gcs.links.zenoh_bus import poll_until
+from gcs.links.wire import WireMode
+from gcs.links.wire.command import CommandCode
+from gcs.links.zenoh.bus import poll_until
+from gcs.links.zenoh.config import BusConfig
 from sitl.ports import free_tcp_port
 from tests.browser.swarm_fixture import SCENARIO, SPEEDUP, SwarmFixture
 
 CHROMIUM = "/usr/bin/chromium"
 REPO = Path(__file__).resolve().parents[2]
 ARTIFACTS = REPO / "test-artifacts"
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+# WebGL through ANGLE's software renderer, so the 3D scene really draws in headless mode
+CHROMIUM_ARGS = ["--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader",
+                 "--enable-unsafe-swiftshader", "--disable-quic", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update",
                  "--disable-sync"]
 DEADLINE_S = 30.0
+STATUS_ROWS = "table.mavswarm-status tbody tr"  # the Vehicles table (plots' legends are tables too)
+STATUS_CELLS = "table.mavswarm-status td"
 
 pytestmark = [
     pytest.mark.browser,
@@ -59,7 +63,7 @@ def viewer_url(swarm):
     http_port = free_tcp_port()
     log = tempfile.TemporaryFile(mode="w+")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "mavswarm", "view", "--zenoh-connect", swarm.endpoint,
+        [sys.executable, "-m", "mavswarm", "view", "--zenoh-connect", swarm.endpoint, "--no-bus-auth",
          "--swarm", "webtest", "--port", str(http_port)],
         cwd=REPO, stdout=subprocess.PIPE, stderr=log, text=True)
     try:
@@ -102,7 +106,7 @@ def open_page(browser, url):
     page.goto(url)
     # every vehicle has a row in the status table once telemetry has arrived
     for s in (1, 2, 3):
-        page.locator("tbody tr").filter(has=page.locator("td", has_text=re.compile(rf"^{s}$"))) \
+        page.locator(STATUS_ROWS).filter(has=page.locator("td", has_text=re.compile(rf"^{s}$"))) \
             .first.wait_for()
     return page
 
@@ -113,6 +117,12 @@ def wait_for(swarm, code, pred=lambda c: True):
     return [c for c in swarm.commands(code) if pred(c)][-1]
 
 
+def choose(page, label, option):
+    """Pick ``option`` in the dropdown labelled ``label``."""
+    page.get_by_label(label, exact=True).click()
+    page.get_by_role("option", name=option, exact=True).click()
+
+
 def set_number(page, label, value):
     box = page.get_by_label(label, exact=True)
     box.fill(str(value))
@@ -121,10 +131,10 @@ def set_number(page, label, value):
 
 def test_page_shows_every_vehicle(viewer_url, browser):
     page = open_page(browser, viewer_url)
-    rows = page.locator("tbody tr").all_inner_texts()
-    ids = {r.split()[0] for r in rows if r.split()}
+    ids = {t.strip() for t in page.locator(STATUS_ROWS + " td:first-child").all_inner_texts()}
     assert {"1", "2", "3"} <= ids
-    assert "leader" in " ".join(rows) and "follower" in " ".join(rows)
+    roles = {t.strip() for t in page.locator(STATUS_ROWS + " td:nth-child(2)").all_inner_texts()}
+    assert roles == {"leader", "follower"}
     page.get_by_text("1 leader, 2 followers").wait_for()
     # what the service says of itself (its status), not what telemetry suggests
     page.get_by_text(f"Scenario: {SCENARIO}").wait_for()
@@ -143,9 +153,9 @@ def test_buttons_send_commands_and_state_follows(viewer_url, browser, swarm):
     page.get_by_role("button", name="Start scenario").click()
     wait_for(swarm, CommandCode.START)
     # the table follows the telemetry: every vehicle shows OFFBOARD
-    poll_until(lambda: page.locator("td", has_text="OFFBOARD").count() >= 3, DEADLINE_S)
+    poll_until(lambda: page.locator(STATUS_CELLS, has_text="OFFBOARD").count() >= 3, DEADLINE_S)
     page.get_by_text("Service phase: running").wait_for()
-    assert page.locator("td", has_text="OFFBOARD").count() >= 3
+    assert page.locator(STATUS_CELLS, has_text="OFFBOARD").count() >= 3
     # let trails grow on the screen: the leader has flown part of its circle
     assert poll_until(lambda: swarm.phase > 0.6, DEADLINE_S)
     ARTIFACTS.mkdir(exist_ok=True)
@@ -157,11 +167,25 @@ def test_buttons_send_commands_and_state_follows(viewer_url, browser, swarm):
 
 def test_offset_panel_sends_set_offset(viewer_url, browser, swarm):
     page = open_page(browser, viewer_url)
-    page.get_by_label("Follower", exact=True).click()
-    page.get_by_role("option", name="3", exact=True).click()
-    set_number(page, "Offset east (m)", -2.5)
-    set_number(page, "Offset north (m)", 1.25)
-    set_number(page, "Offset up (m)", 0.5)
+    choose(page, "Follower", "3")
+    # the panel fills in follower 3's current offset (the fixture's V: -1.5, -1.5, 0); type after it
+    north = page.get_by_label("Offset north (m)", exact=True)
+    assert poll_until(lambda: north.input_value() == "-1.5", DEADLINE_S), north.input_value()
+    time.sleep(1.0)  # the fill runs on the server's thread pool: let every write of it land before typing
+    typed = {"Offset east (m)": "-2.5", "Offset north (m)": "1.25", "Offset up (m)": "0.5"}
+
+    def shown() -> bool:
+        return all(page.get_by_label(k, exact=True).input_value() == v for k, v in typed.items())
+
+    # a fill still on its way from the server may overwrite a field typed just before it lands:
+    # type again until all three show what was typed
+    for _ in range(3):
+        for label, value in typed.items():
+            set_number(page, label, value)
+        time.sleep(0.5)
+        if shown():
+            break
+    assert shown()
     page.get_by_role("button", name="Apply offset").click()
     cmd = wait_for(swarm, CommandCode.SET_OFFSET)
     assert cmd.target_sysid == 3
@@ -186,8 +210,8 @@ def test_tabs_share_state(viewer_url, browser, swarm):
     first.close()  # a closed tab loses nothing: a new one sees the same server-side state
     second = open_page(browser, viewer_url)
     second.get_by_text("ARM_ALL accepted").first.wait_for()
-    poll_until(lambda: second.locator("td", has_text="yes").count() >= 3, DEADLINE_S)
-    assert second.locator("td", has_text="yes").count() >= 3
+    poll_until(lambda: second.locator(STATUS_CELLS, has_text="yes").count() >= 3, DEADLINE_S)
+    assert second.locator(STATUS_CELLS, has_text="yes").count() >= 3
 
 
 def test_camera_follows_the_swarm_until_unticked(swarm, browser):
@@ -195,13 +219,15 @@ def test_camera_follows_the_swarm_until_unticked(swarm, browser):
     look-at point goes to the fixture swarm's centroid, at a distance that fits the swarm."""
     import numpy as np
 
-    from web.app import Viewer
-    from web.camera import fit_distance_m
+    from web.app import Viewer, ViewerConfig
+    from web.camera import CameraMode, fit_distance_m
 
-    viewer = Viewer(BusConfig(swarm="webtest", connect=(swarm.endpoint,)), port=free_tcp_port())
+    viewer = Viewer(ViewerConfig(BusConfig(swarm="webtest", connect=(swarm.endpoint,)), port=free_tcp_port()))
     viewer.start()
     try:
         page = open_page(browser, viewer.url)
+        choose(page, "Camera", CameraMode.FOLLOW.value)
+        assert poll_until(lambda: viewer.camera.mode is CameraMode.FOLLOW, DEADLINE_S)
 
         def positions():
             return np.array([m.p_enu_m for m in viewer._bus.latest_telemetry().values()])
@@ -226,10 +252,10 @@ def test_camera_follows_the_swarm_until_unticked(swarm, browser):
         # The fit is taken when following starts, with whatever field of view and vehicles the
         # tab had reported by then (its fov arrives after it connects), so assert what a user
         # needs: the whole swarm is in view, and the camera is not absurdly far from it.
-        fit = fit_distance_m(positions(), cam.fov)
+        fit = fit_distance_m(positions(), cam.fov, aspect=cam.aspect)
         assert 0.9 * fit <= dist <= max(3.0 * fit, 30.0), (dist, fit)
-        page.get_by_label("Follow swarm", exact=True).uncheck()
-        assert poll_until(lambda: not viewer.camera.enabled, DEADLINE_S)
+        choose(page, "Camera", CameraMode.FREE.value)
+        assert poll_until(lambda: viewer.camera.mode is CameraMode.FREE, DEADLINE_S)
         before = np.array(cam.look_at)
         page.get_by_role("button", name="Arm all").click()
         page.get_by_role("button", name="Start scenario").click()

@@ -1,4 +1,4 @@
-"""DESIGN.md section 1: the import directions between rooms hold (import-linter)."""
+"""docs/architecture.md: the import directions between rooms hold (import-linter)."""
 
 import ast
 import pathlib
@@ -18,7 +18,7 @@ def test_import_linter_contracts_hold():
 
 
 def _imported_modules(path: pathlib.Path) -> set[str]:
-    names = set()
+    names: set[str] = set()
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.Import):
             names.update(a.name.split(".")[0] for a in node.names)
@@ -38,9 +38,30 @@ def test_control_math_and_onboard_controllers_use_no_clocks_or_io():
     pure = list((ROOT / "gcs" / "control").glob("*.py"))
     pure += [ROOT / "vehicles" / f"{m}.py" for m in
              ("params", "frames", "dynamics", "integrators", "translational", "plant",
-              "autopilot", "commands", "attitude_mpc", "position_control")]
+              "autopilot", "commands", "attitude_mpc", "position_control", "batch", "fleet", "compiled")]
     for path in pure:
         if not path.exists():
             continue
         bad = _imported_modules(path) & CLOCKS_AND_IO
         assert not bad, f"{path.relative_to(ROOT)} imports {sorted(bad)}"
+
+
+# Adapters (argparse in, exit code out; what the terminal shows) live in mavswarm/ only. These
+# are being moved there on other branches: drop each from the list when it lands.
+ADAPTERS_PENDING = {"vehicles/process.py", "sitl/launcher.py"}
+
+
+def _library_files():
+    for room in ("gcs", "vehicles", "sitl", "web"):
+        for path in (ROOT / room).rglob("*.py"):
+            if str(path.relative_to(ROOT)) not in ADAPTERS_PENDING:
+                yield path
+
+
+def test_library_rooms_hold_no_argparse_and_no_print():
+    for path in _library_files():
+        tree = ast.parse(path.read_text())
+        assert "argparse" not in _imported_modules(path), f"{path.relative_to(ROOT)} imports argparse"
+        calls = [n for n in ast.walk(tree) if isinstance(n, ast.Call) and isinstance(n.func, ast.Name)
+                 and n.func.id == "print"]
+        assert not calls, f"{path.relative_to(ROOT)} prints (line {calls[0].lineno}): log, or print in mavswarm/"

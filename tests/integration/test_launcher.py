@@ -1,8 +1,10 @@
 """The swarm launcher with real vehicle processes on loopback.
 
-Crash policy under test (documented in sitl/launcher.py): when a vehicle exits
-unexpectedly, ``mavswarm sitl`` reports it (sysid, exit code/signal), stops all the others
-and exits with ExitCode.VEHICLE_EXITED. Every test stops what it started, by PID.
+Crash policy under test (documented in sitl/launcher.py and docs/faults.md): when a vehicle
+(host) exits unexpectedly, ``mavswarm sitl`` reports it (its sysids, exit code/signal) and
+keeps the others running (they may be in the air); on SIGINT/SIGTERM it stops them and exits
+with ExitCode.VEHICLE_EXITED. Every test stops what it started, by PID.
+Hosts of many vehicles: tests/integration/test_vehicle_host.py.
 """
 
 from __future__ import annotations
@@ -67,7 +69,7 @@ class SitlProcess:
                 if line.startswith(prefix):
                     return line
             left = deadline - time.monotonic()
-            if left <= 0 or self.proc.poll() is not None and not self._read(0):
+            if left <= 0 or (self.proc.poll() is not None and not self._read(0)):
                 raise AssertionError(f"no {prefix!r} line; stdout={self.lines} "
                                      f"stderr={self.stderr()[-2000:]}")
             self._read(left)
@@ -177,6 +179,7 @@ def test_wait_ready_fails_at_once_when_a_vehicle_dies_before_its_heartbeat():
 def test_vehicles_start_where_the_scenario_puts_them():
     """Example One's starts arrive at the vehicles: LOCAL_POSITION_NED is (y, x, -z) of ENU."""
     from pymavlink import mavutil
+
     from sitl.scenarios import ScenarioName, scenario_starts
 
     starts = scenario_starts(ScenarioName.LINE)
@@ -199,8 +202,9 @@ def test_vehicles_start_where_the_scenario_puts_them():
 
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
 def test_sitl_command_stops_all_children_on_signal(sitl, signum):
+    """One process per vehicle (``--vehicles-per-host 1``): each a plain ``mavswarm vehicle``."""
     base = free_base_port(3)
-    p = sitl("--vehicles", "3", "--base-port", str(base), "--log-level", "WARNING")
+    p = sitl("--vehicles", "3", "--vehicles-per-host", "1", "--base-port", str(base), "--log-level", "WARNING")
     p.wait_line("ALL READY", READY_TIMEOUT_S)
     p.children = psutil.Process(p.proc.pid).children(recursive=True)
     ready = sorted(int(line.split()[1].split("=")[1]) for line in p.lines if line.startswith("READY"))
@@ -216,16 +220,22 @@ def test_sitl_command_stops_all_children_on_signal(sitl, signum):
     assert all(gone(c.pid) for c in p.children)
 
 
-def test_sitl_command_reports_a_crashed_vehicle_and_stops_the_rest(sitl):
+def test_sitl_command_reports_a_crashed_vehicle_and_keeps_the_rest_flying(sitl):
     base = free_base_port(3)
-    p = sitl("--scenario", "line", "--base-port", str(base), "--log-level", "WARNING")
+    p = sitl("--scenario", "line", "--vehicles-per-host", "1", "--base-port", str(base), "--log-level", "WARNING")
     p.wait_line("ALL READY", READY_TIMEOUT_S)
     p.children = psutil.Process(p.proc.pid).children(recursive=True)
     victim = next(c for c in p.children if "--sysid=2" in c.cmdline())
     victim.kill()
-    assert p.proc.wait(60) == ExitCode.VEHICLE_EXITED
+    others = [c for c in p.children if c.pid != victim.pid]
+    deadline = time.monotonic() + 30
+    while "vehicle sysid=2" not in p.stderr() and time.monotonic() < deadline:
+        time.sleep(0.1)
     err = p.stderr()
-    assert "vehicle sysid=2" in err and "killed by SIGKILL" in err and "stopping the swarm" in err
+    assert "vehicle sysid=2" in err and "killed by SIGKILL" in err and "the other 2 host(s) keep running" in err
+    assert p.proc.poll() is None and all(c.is_running() for c in others)  # the others are not stopped under it
+    p.proc.send_signal(signal.SIGTERM)
+    assert p.proc.wait(60) == ExitCode.VEHICLE_EXITED
     assert all(gone(c.pid) for c in p.children)
 
 
@@ -265,7 +275,8 @@ def test_sitl_command_refuses_a_busy_port(sitl):
 @pytest.mark.skipif(sys.platform != "linux", reason="PR_SET_PDEATHSIG is Linux-only")
 def test_vehicles_die_with_a_killed_launcher(sitl):
     """Even SIGKILL of ``mavswarm sitl`` (no clean-up possible) leaves no vehicle behind."""
-    p = sitl("--vehicles", "2", "--base-port", str(free_base_port(2)), "--log-level", "WARNING")
+    p = sitl("--vehicles", "2", "--vehicles-per-host", "1", "--base-port", str(free_base_port(2)),
+             "--log-level", "WARNING")
     p.wait_line("ALL READY", READY_TIMEOUT_S)
     p.children = psutil.Process(p.proc.pid).children(recursive=True)
     assert len(p.children) == 2

@@ -1,4 +1,4 @@
-"""gcs.links.mavlink_link against real ``mavswarm vehicle`` processes on loopback.
+"""gcs.links.mavlink.link against real ``mavswarm vehicle`` processes on loopback.
 
 Every vehicle is a subprocess from tests/procs.py, stopped by PID in a ``finally`` (the
 VehicleProc context manager), also when a test fails. Readiness is a HEARTBEAT seen; every
@@ -10,19 +10,29 @@ from __future__ import annotations
 import math
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
+from pymavlink.dialects.v20 import common as mav
 
-from gcs.links.mavlink_link import (
-    CommandRejected, CommandTimeout, FlightMode, LandedState, LinkConfig, LinkLost, LinkTimeout, MavlinkLink,
+from gcs.links.mavlink.link import (
+    CommandRejected,
+    CommandTimeout,
+    FlightMode,
+    LandedState,
+    LinkConfig,
+    LinkLost,
+    LinkTimeout,
+    MavlinkLink,
     ParamRejected,
 )
 from tests.procs import VehicleProc, free_udp_port
 from vehicles.params import PAPER_QUAD
-from pymavlink.dialects.v20 import common as mav
 
 pytestmark = pytest.mark.integration
 
@@ -272,7 +282,7 @@ def test_offboard_rotor_speeds_and_attitude_setpoints_keep_it_hovering():
                         q = [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
                         link.send_attitude(q, f_hover * scale)
                     sent["n"] += 1
-            except BaseException as exc:  # noqa: BLE001 - reported by the test thread
+            except BaseException as exc:
                 errors.append(exc)
 
         th = threading.Thread(target=control_loop, daemon=True)
@@ -315,10 +325,11 @@ def test_timesync_gives_a_finite_rtt_and_a_sim_clock_estimate():
 
 
 def test_redundant_streams_are_not_decoded_but_still_recorded(tmp_path):
-    """ATTITUDE (after ATTITUDE_QUATERNION), GLOBAL_POSITION_INT (after home), SYSTEM_TIME: skipped, yet in the .tlog."""
+    """ATTITUDE (after ATTITUDE_QUATERNION), GLOBAL_POSITION_INT (after home), SYSTEM_TIME: skipped,
+    yet in the .tlog."""
     from pymavlink import mavutil
 
-    from gcs.links.tlog import RecordingLink, TlogWriter
+    from gcs.links.mavlink.tlog import RecordingLink, TlogWriter
 
     skipped = ("ATTITUDE", "GLOBAL_POSITION_INT", "SYSTEM_TIME")
     path = tmp_path / "vehicle-11.tlog"
@@ -359,3 +370,33 @@ def test_set_param_speedup_and_the_clock_refits():
         _wait_for(lambda: link.wait_telemetry_after(tel.t_sim_s + 3.0, WAIT_S) is not None, "3 sim s more")
         assert 2.0 < link.sim_rate < 6.0
         assert link.connected
+
+
+def test_tlog_flight_modes_are_the_vehicles_own(tmp_path):
+    """pymavlink's mavflightmodes.py on a service .tlog reports the vehicle's modes only: the
+    service's own HEARTBEATs (sysid 255, no mode) are not recorded, what it sends otherwise is."""
+    from pymavlink import mavutil
+
+    from gcs.links.mavlink.tlog import RecordingLink, TlogWriter
+
+    path = tmp_path / "vehicle-13.tlog"
+    with VehicleProc(sysid=13, speedup=4) as v, RecordingLink(13, v.port, tlog=TlogWriter(path)) as link:
+        link.wait_connected(READY_S)
+        tel = link.wait_telemetry_after(-math.inf, WAIT_S)
+        _wait_for(lambda: link.wait_telemetry_after(tel.t_sim_s + 6.0, WAIT_S) is not None, "6 sim s of HOLD")
+    conn = mavutil.mavlink_connection(str(path), dialect="common")
+    beats: dict[int, int] = {}
+    sent: set[str] = set()
+    while (m := conn.recv_match()) is not None:
+        if m.get_type() == "HEARTBEAT":
+            beats[m.get_srcSystem()] = beats.get(m.get_srcSystem(), 0) + 1
+        elif m.get_srcSystem() != 13:
+            sent.add(m.get_type())
+    assert set(beats) == {13} and beats[13] >= 5, beats
+    assert "TIMESYNC" in sent, sent  # the service's other traffic is still there
+    tool = Path(sys.executable).parent / "mavflightmodes.py"
+    out = subprocess.run([sys.executable, str(tool), str(path)], capture_output=True, text=True, timeout=60,
+                         cwd=tmp_path).stdout
+    changes = [ln for ln in out.splitlines() if "MAV.flightmode=" in ln]
+    assert len(changes) == 1 and "MAV.flightmode=LOITER" in changes[0], out  # PX4's HOLD, once
+    assert "LOITER  100% of flight time" in out, out

@@ -38,7 +38,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.procs import VehicleProc, mavutil
+from tests.procs import VehicleProc, key_file, mavutil
 
 pytestmark = pytest.mark.integration
 
@@ -249,3 +249,34 @@ def test_mavproxy_discovers_reads_params_arms_takes_off_lands_disarms(tmp_path):
         assert v.proc.poll() is None, v.logs()
         assert v.stop() == 0, v.logs()
     assert rc == 1, "MAVProxy ends its shell with sys.exit(1) on stdin EOF; anything else: it was killed"
+
+
+def test_mavproxy_with_the_swarm_key_flies_a_signed_vehicle(tmp_path):
+    """A vehicle with --signing-key refuses MAVProxy's commands until MAVProxy's signing module
+    has the same passphrase (``signing key PASSPHRASE``); then it arms, takes off and lands.
+    With ``set allow_unsigned 0`` MAVProxy also accepts only the vehicle's validly signed frames."""
+    path, _ = key_file(tmp_path)
+    with VehicleProc(SYSID, speedup=SPEEDUP, extra=["--signing-key", str(path)]) as v:
+        mp = MavProxyProc(v.port, SYSID, tmp_path / "mavproxy")
+        try:
+            mp.expect(rf"Detected vehicle {SYSID}:1")  # telemetry is readable without the key
+            at = mp.send("arm throttle")
+            mp.expect(r"unsigned COMMAND_LONG 400 from 255 rejected", at)
+            assert "ARMED" not in mp.output[at:].replace("DISARMED", "")
+            at = mp.send(f"signing key {path.read_text().strip()}")
+            mp.expect(r"Setup signing key", at)
+            mp.send("set allow_unsigned 0")
+            poll(mp, "arm throttle", r"\bARMED\b")
+            at = mp.send(set_mode("TAKEOFF"))
+            mp.expect(r"Got COMMAND_ACK: DO_SET_MODE: ACCEPTED", at)
+            wait_altitude(mp, lambda z: z > 1.9, "> 1.9 m")
+            at = mp.send(set_mode("LAND"))
+            mp.expect(r"Got COMMAND_ACK: DO_SET_MODE: ACCEPTED", at)
+            wait_altitude(mp, lambda z: z < 0.05, "< 0.05 m (on the ground)")
+            mp.expect(r"\bDISARMED\b", at)
+        finally:
+            rc = mp.stop()
+            print(mp.output)
+        assert v.proc.poll() is None, v.logs()
+        assert v.stop() == 0, v.logs()
+    assert rc == 1

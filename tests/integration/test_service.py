@@ -24,13 +24,15 @@ import psutil
 import pytest
 
 from gcs.runlog import read_run_log
+from gcs.service.outcome import ExitCode
 from sitl.launcher import Swarm, SwarmConfig, free_base_port
 from sitl.ports import free_tcp_port
 from sitl.scenarios import builtin_scenario
+from sitl.signing_key import load_signing_key, swarm_signing_key
 from tests.procs import REPO
 
 os.environ["MAVLINK20"] = "1"
-from pymavlink import mavutil  # noqa: E402
+from pymavlink import mavutil
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -57,6 +59,19 @@ class Proc:
                 self.p.wait(10)
         self._out.close()
         return self.p.returncode
+
+
+def swarm_key():
+    """The test session's swarm key file, which the `mavswarm formation` processes use by default."""
+    return swarm_signing_key("default")[0]
+
+
+def viewer_security(swarm: str = "default"):
+    """A viewer's credentials in the swarm's default secrets directory, which the processes a
+    test starts without ``--bus-credentials`` use too (tests/conftest.py keeps it per session)."""
+    from gcs.links.zenoh.credentials import swarm_bus_security
+    from gcs.links.zenoh.security import VIEWER
+    return swarm_bus_security(swarm, None, VIEWER)[0]
 
 
 def kill_tree(procs: list[psutil.Process]) -> None:
@@ -106,6 +121,9 @@ def test_demo_headless_reaches_formation_and_writes_logs(tmp_path):
     assert rc == 0, demo.text()
     m = json.loads((out / "metrics.json").read_text())
     assert m["scenario"] == "line" and m["info"] == "full" and m["live"] is True
+    # the story at the end, as `mavswarm simulate` tells it, and its figures
+    assert "line / full: leader error" in demo.text() and "follower 3: formation error" in demo.text()
+    assert (out / "figures" / "trajectories_3d.png").is_file() and (out / "figures" / "rotors_2.png").is_file()
     assert m["leader"]["tracking_error_final_m"] < 0.3, m["leader"]
     for f in m["followers"]:  # offline after 10 s: 0.014 and 0.047 m
         assert f["formation_error_final_m"] < 0.5, f
@@ -137,14 +155,14 @@ def test_demo_headless_reaches_formation_and_writes_logs(tmp_path):
 
 def test_sigint_of_demo_leaves_no_process_and_readable_logs(tmp_path):
     out = tmp_path / "run"
-    demo = Proc(["demo", "--headless", "--duration", "120", "--speedup", "2",
+    demo = Proc(["demo", "--headless", "--scenario", "line", "--duration", "120", "--speedup", "2",
                  f"--base-port={free_base_port(3)}", f"--log-dir={out}", "--log-level=WARNING"],
                 tmp_path / "demo.log")
     children: list[psutil.Process] = []
     try:
         assert poll(lambda: rows(out / "run.csv") >= 15, 150, demo), demo.text()
         children = psutil.Process(demo.p.pid).children(recursive=True)
-        assert len(children) >= 3  # the vehicles
+        assert len(children) >= 2  # the vehicle hosts (3 vehicles over one host per core)
         demo.p.send_signal(signal.SIGINT)
         rc = demo.p.wait(90)
         assert rc == 0, demo.text()
@@ -166,7 +184,8 @@ def _leader_and_follower(tmp_path, duration_s: float, speedup: float):
     starts = tuple(s for s in builtin_scenario("line").starts if s.sysid in (1, 2))
     common = ["--scenario=line", f"--duration={duration_s}", f"--speedup={speedup}", f"--base-port={base}",
               "--log-level=INFO"]
-    swarm = Swarm(SwarmConfig(starts=starts, base_port=base, speedup=speedup, log_dir=tmp_path / "vehicles"))
+    swarm = Swarm(SwarmConfig(starts=starts, base_port=base, speedup=speedup, log_dir=tmp_path / "vehicles",
+                              signing_key_file=swarm_key()))
     leader_args = ["formation", "--agent=1", "--followers-wait=0", f"--zenoh-listen=tcp/127.0.0.1:{z_leader}",
                    f"--log-dir={tmp_path / 'l'}", *common]
     follower_args = ["formation", "--agent=2", f"--zenoh-listen=tcp/127.0.0.1:{z_follower}",
@@ -176,7 +195,8 @@ def _leader_and_follower(tmp_path, duration_s: float, speedup: float):
 
 def test_spread_swarm_follower_holds_and_exits_when_its_leader_dies(tmp_path):
     """SIGKILL of the leader's process: the follower stops flying on its data (stale ->
-    HOLD, or at once when the leader's liveliness token goes) and exits by itself, 0."""
+    HOLD, or at once when the leader's liveliness token goes) and exits by itself, with
+    AGENT_LOST (the run did not succeed; docs/faults.md)."""
     swarm, leader_args, follower_args = _leader_and_follower(tmp_path, 120, 2.0)
     with swarm:
         swarm.wait_ready(60)
@@ -188,9 +208,9 @@ def test_spread_swarm_follower_holds_and_exits_when_its_leader_dies(tmp_path):
             leader.stop(signal.SIGKILL)  # the leader's agent dies: its data ages on the bus
             rc = follower.p.wait(60)
             text = follower.text()
-            assert rc == 0, text
-            assert "leader's process is gone" in text or "HOLD until it is fresh again" in text, text
-            assert "scenario done" in text, text
+            assert rc in (ExitCode.AGENT_LOST, ExitCode.FAILSAFE), text  # its vehicle may have held on its own
+            assert "the leader's process (agent 1) is gone" in text or "HOLD until it is fresh again" in text, text
+            assert "scenario done" in text or "the run ends" in text, text
         finally:
             leader.stop(signal.SIGKILL)
             follower.stop()
@@ -208,8 +228,9 @@ def test_spread_swarm_held_follower_resumes_when_its_leader_comes_back(tmp_path)
         # The stopped leader process sends no heartbeat either: its vehicle would land on the
         # 3 s (1.5 s wall) GCS-loss failsafe, which the follower's hold detection plus this
         # test's polling can exceed. Here the leader is to come back, so give it 20 s.
-        from gcs.links.mavlink_link import MavlinkLink
-        with MavlinkLink(1, swarm.config.base_port + 1) as link:
+        from gcs.links.mavlink.link import LinkConfig, MavlinkLink
+        signed = LinkConfig(signing=load_signing_key(swarm_key()))  # the vehicles refuse unsigned writes
+        with MavlinkLink(1, swarm.config.base_port + 1, config=signed) as link:
             link.wait_connected(10)
             link.set_param("COM_DL_LOSS_T", 20.0)
         follower = Proc(follower_args, tmp_path / "follower.log")  # first: it waits for fresh data
@@ -222,9 +243,10 @@ def test_spread_swarm_held_follower_resumes_when_its_leader_comes_back(tmp_path)
                 assert poll(lambda: "HOLD until it is fresh again" in follower.text(), 20, follower), follower.text()
             finally:
                 leader.p.send_signal(signal.SIGCONT)
-            assert poll(lambda: "back in OFFBOARD" in follower.text(), 30, follower), follower.text()
-            assert leader.p.wait(120) == 0, leader.text()
-            assert follower.p.wait(60) == 0, follower.text()
+            assert poll(lambda: "back in OFFBOARD" in follower.text(), 30, follower), follower.text() + leader.text()
+            # The stopped leader's vehicle held on its own failsafe meanwhile: the leader says so.
+            assert leader.p.wait(120) in (ExitCode.OK, ExitCode.FAILSAFE), leader.text()
+            assert follower.p.wait(60) == 0, follower.text()  # its leader finished: it did too
         finally:
             leader.p.send_signal(signal.SIGCONT)
             leader.stop()
@@ -235,26 +257,27 @@ def test_spread_swarm_held_follower_resumes_when_its_leader_comes_back(tmp_path)
 
 
 def test_viewer_commands_over_zenoh_drive_the_service(tmp_path):
-    from gcs.links.bus_config import BusConfig
-    from gcs.links.codec import InfoPattern as WireInfo
-    from gcs.links.codec import StateFull, StateLimited, WireMode
-    from gcs.links.command_codec import Command
-    from gcs.links.keys import Role
-    from gcs.links.zenoh_bus import ZenohBus, poll_until
+    from gcs.control.info import InfoPattern as WireInfo
+    from gcs.links.wire import StateFull, StateLimited, WireMode
+    from gcs.links.wire.command import Command
+    from gcs.links.zenoh.bus import ZenohBus, poll_until
+    from gcs.links.zenoh.config import BusConfig
+    from gcs.links.zenoh.keys import Role
 
     sc = builtin_scenario("line")
     base, zport = free_base_port(3), free_tcp_port()
-    with Swarm(SwarmConfig(starts=sc.starts, base_port=base, speedup=2.0, log_dir=tmp_path / "v")) as swarm:
+    with Swarm(SwarmConfig(starts=sc.starts, base_port=base, speedup=2.0, log_dir=tmp_path / "v",
+                           signing_key_file=swarm_key())) as swarm:
         swarm.wait_ready(60)
         svc = Proc(["formation", "--wait-start", f"--zenoh-listen=tcp/127.0.0.1:{zport}", "--speedup=2",
                     f"--base-port={base}", "--log-level=INFO"], tmp_path / "service.log")
         try:
-            with ZenohBus(BusConfig.loopback("default", None, [zport]), node_id=9) as bus:
+            with ZenohBus(BusConfig.loopback("default", None, [zport], security=viewer_security()), node_id=9) as bus:
                 bus.watch_alive()
                 bus.subscribe_telemetry()
                 assert poll_until(lambda: (Role.SERVICE, 0) in bus.alive(), 90), svc.text()
                 # the service's status: answered at once by its queryable, then put on changes
-                from gcs.links.status_codec import ServicePhase
+                from gcs.links.wire.status import ServicePhase
                 bus.subscribe_service_status()
                 bus.subscribe_states(None)
                 assert poll_until(lambda: bus.latest_service_status() is not None, 30), svc.text()
@@ -320,9 +343,9 @@ def test_viewer_commands_over_zenoh_drive_the_service(tmp_path):
 def test_demo_viewer_connects_where_the_service_listens(tmp_path):
     """``mavswarm demo --zenoh-listen tcp/0.0.0.0:P`` (not headless): the viewer process is
     told to connect to tcp/127.0.0.1:P, and a bus connected the same way sees the service."""
-    from gcs.links.bus_config import BusConfig
-    from gcs.links.keys import Role
-    from gcs.links.zenoh_bus import ZenohBus, poll_until
+    from gcs.links.zenoh.bus import ZenohBus, poll_until
+    from gcs.links.zenoh.config import BusConfig
+    from gcs.links.zenoh.keys import Role
 
     zport, http = free_tcp_port(), free_tcp_port()
     demo = Proc(["demo", "--scenario=line", "--speedup=2", f"--base-port={free_base_port(3)}",
@@ -341,8 +364,8 @@ def test_demo_viewer_connects_where_the_service_listens(tmp_path):
     try:
         assert poll(lambda: viewer() is not None, 150, demo), demo.text()
         connect = [a.split("=", 1)[1] for a in viewer().cmdline() if a.startswith("--zenoh-connect=")]
-        assert connect == [f"tcp/127.0.0.1:{zport}"], viewer().cmdline()
-        with ZenohBus(BusConfig(swarm="default", connect=tuple(connect)), node_id=9) as bus:
+        assert connect == [f"tls/127.0.0.1:{zport}"], viewer().cmdline()  # the bus is authenticated: TLS
+        with ZenohBus(BusConfig(swarm="default", connect=tuple(connect), security=viewer_security()), node_id=9) as bus:
             bus.watch_alive()
             assert poll_until(lambda: (Role.SERVICE, 0) in bus.alive(), 90), demo.text()
             assert poll_until(lambda: (Role.LEADER, 1) in bus.alive(), 30), demo.text()
@@ -361,7 +384,8 @@ def test_spread_swarm_one_process_per_agent_reaches_formation(tmp_path):
     common = ["--scenario=line", "--followers=3", "--duration=15", "--speedup=1", f"--base-port={base}",
               "--log-level=WARNING"]
     agents: dict[int, Proc] = {}
-    with Swarm(SwarmConfig(starts=sc.starts, base_port=base, speedup=1.0, log_dir=tmp_path / "v")) as swarm:
+    with Swarm(SwarmConfig(starts=sc.starts, base_port=base, speedup=1.0, log_dir=tmp_path / "v",
+                           signing_key_file=swarm_key())) as swarm:
         swarm.wait_ready(60)
         try:
             for s in sc.formation.followers:  # before the leader: they wait for it on the bus
@@ -393,18 +417,19 @@ def test_spread_swarm_one_process_per_agent_reaches_formation(tmp_path):
 def _service_with_viewer_bus(tmp_path, extra: list[str]):
     """A swarm of Example One at speed-up 2, ``mavswarm formation`` on it with ``extra``
     flags, and a viewer's Zenoh bus that sees the service alive: yields (svc, bus, log dir)."""
-    from gcs.links.bus_config import BusConfig
-    from gcs.links.keys import Role
-    from gcs.links.zenoh_bus import ZenohBus, poll_until
+    from gcs.links.zenoh.bus import ZenohBus, poll_until
+    from gcs.links.zenoh.config import BusConfig
+    from gcs.links.zenoh.keys import Role
 
     sc = builtin_scenario("line")
     base, zport, out = free_base_port(3), free_tcp_port(), tmp_path / "run"
-    with Swarm(SwarmConfig(starts=sc.starts, base_port=base, speedup=2.0, log_dir=tmp_path / "v")) as swarm:
+    with Swarm(SwarmConfig(starts=sc.starts, base_port=base, speedup=2.0, log_dir=tmp_path / "v",
+                           signing_key_file=swarm_key())) as swarm:
         swarm.wait_ready(60)
         svc = Proc(["formation", f"--zenoh-listen=tcp/127.0.0.1:{zport}", "--speedup=2", f"--base-port={base}",
                     f"--log-dir={out}", "--log-level=INFO", *extra], tmp_path / "service.log")
         try:
-            with ZenohBus(BusConfig.loopback("default", None, [zport]), node_id=9) as bus:
+            with ZenohBus(BusConfig.loopback("default", None, [zport], security=viewer_security()), node_id=9) as bus:
                 bus.watch_alive()
                 bus.subscribe_telemetry()
                 assert poll_until(lambda: (Role.SERVICE, 0) in bus.alive(), 90), svc.text()
@@ -418,7 +443,7 @@ def test_set_offset_over_zenoh_moves_the_follower_to_its_new_slot(tmp_path):
     the run log's error of follower 2 (measured from leader + its slot now) falls under
     0.1 m before the end (and ends under 0.3 m: on this shared machine it was seen to ring
     at 0.1-0.2 m late in the run), and its target is the leader plus the NEW slot."""
-    from gcs.links.command_codec import Command
+    from gcs.links.wire.command import Command
 
     gen = _service_with_viewer_bus(tmp_path, ["--duration=15"])
     svc, bus, out = next(gen)
@@ -446,9 +471,9 @@ def poll_until_rows(path: Path, n: int, proc: Proc) -> bool:
 
 def test_set_scenario_while_held_flies_the_new_scenario_from_its_start(tmp_path):
     """Line for a few seconds, HOLD, SET_SCENARIO spiral (refused while RUNNING, accepted
-    held), RESUME: the run log restarts at t = 0 on the spiral and the leader's tracking
-    error of it falls."""
-    from gcs.links.command_codec import Command
+    held), RESUME: the line's log is kept as run.1.csv, run.csv starts at t = 0 on the
+    spiral, and the leader's tracking error of it falls."""
+    from gcs.links.wire.command import Command
 
     gen = _service_with_viewer_bus(tmp_path, ["--wait-start", "--duration=20"])
     svc, bus, out = next(gen)
@@ -462,17 +487,19 @@ def test_set_scenario_while_held_flies_the_new_scenario_from_its_start(tmp_path)
         assert not r.accepted and "unknown scenario" in r.message, r.message
         r = bus.send_command(Command.set_scenario("spiral"), 5)
         assert r.accepted and "SpiralReference" in r.message and "RESUME" in r.message, r.message
-        held_rows = rows(out / "run.csv")
+        assert poll(lambda: (out / "run.1.csv").is_file(), 30, svc), svc.text()
         assert bus.send_command(Command.resume(), 5).accepted
         # 20 s of spiral (67 steps of T = 0.3 s, 3 rows a step): then FINISHED, held
-        assert poll(lambda: rows(out / "run.csv") >= held_rows + 3 * 67, 120, svc), svc.text()
+        assert poll(lambda: rows(out / "run.csv") >= 3 * 67, 120, svc), svc.text()
         assert poll(lambda: "scenario done" in svc.text(), 30, svc), svc.text()
     finally:
         gen.close()
+    line = read_run_log(out / "run.1.csv").vehicles[1]
+    assert len(line["t_s"]) >= 12 and float(line["target_x_m"][0]) != pytest.approx(10.0, abs=0.3)
     lead = read_run_log(out / "run.csv").vehicles[1]
     t, err = np.asarray(lead["t_s"]), np.asarray(lead["error_m"])
-    back = int(np.flatnonzero(np.diff(t) < 0)[0]) + 1  # the spiral's t = 0
-    assert t[back] == pytest.approx(0.0, abs=1e-9) and len(t) - back >= 60
+    back = 0  # the spiral's t = 0
+    assert t[back] == pytest.approx(0.0, abs=1e-9) and np.all(np.diff(t) > 0) and len(t) >= 60
     spiral = err[back:]
     assert float(spiral[-1]) < 0.5 and float(spiral[-1]) < 0.25 * float(np.max(spiral[:20])), spiral[::5]
     assert float(lead["target_x_m"][back]) == pytest.approx(10.0, abs=0.3)  # eq. (28) at t = 0: (10, 0, 0)

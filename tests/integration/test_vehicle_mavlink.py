@@ -1,4 +1,4 @@
-"""`mavswarm vehicle` over real UDP on loopback, with pymavlink as the client (DESIGN.md section 3).
+"""`mavswarm vehicle` over real UDP on loopback, with pymavlink as the client (docs/mavlink.md).
 
 Tests that do not fly share one vehicle (module fixture); flight tests start their own.
 Nothing here asserts wall-clock timing: message rates are checked on the simulated
@@ -53,10 +53,11 @@ def sys_status(conn):
     return wait_msg(conn, "SYS_STATUS")
 
 
-@pytest.fixture(scope="module")
-def ground_vehicle():
-    """One disarmed vehicle at ENU (3, 1, 0), shared by the tests that do not fly."""
-    with VehicleProc(SYSID, speedup=4, extra=["--x", "3", "--y", "1"]) as v:
+@pytest.fixture(scope="module", params=[0, 3], ids=["alone", "in-a-host"])
+def ground_vehicle(request):
+    """One disarmed vehicle at ENU (3, 1, 0), shared by the tests that do not fly: a
+    ``mavswarm vehicle``, then the same vehicle inside a host with 3 others."""
+    with VehicleProc(SYSID, speedup=4, extra=["--x", "3", "--y", "1"], neighbours=request.param) as v:
         conn = connect(v.port)
         v.wait_ready(conn)
         yield v, conn
@@ -119,7 +120,7 @@ def test_set_message_interval_changes_a_rate(ground):
         stamps = [wait_msg(conn, "ATTITUDE").time_boot_ms for _ in range(n)]
         return set(np.diff(stamps))
 
-    assert deltas(6) == {20}  # 50 Hz of simulated time
+    assert deltas(6) == {100}  # the default: 10 Hz of simulated time (docs/vehicles.md)
     assert command(conn, mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_ATTITUDE, 200_000).result == 0
     wait_msg(conn, "ATTITUDE")  # may still be on the old grid
     assert deltas(4) == {200}
@@ -133,9 +134,12 @@ def test_set_message_interval_changes_a_rate(ground):
              cond=lambda m: (m.get_type() == "ATTITUDE" and m.time_boot_ms > t_off and late.append(m))
              or (m.get_type() == "LOCAL_POSITION_NED" and m.time_boot_ms > t_off + 1000))
     assert not late
-    assert command(conn, mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_ATTITUDE, 0).result == 0
+    assert command(conn, mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_ATTITUDE, 20_000).result == 0
     wait_msg(conn, "ATTITUDE")
     assert deltas(4) == {20}
+    assert command(conn, mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_ATTITUDE, 0).result == 0  # default
+    wait_msg(conn, "ATTITUDE")
+    assert deltas(3) == {100}
     assert command(conn, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 12345, 1000).result == mav.MAV_RESULT_UNSUPPORTED
 
 
@@ -260,8 +264,9 @@ def test_bad_and_good_start_parameters():
         conn.close()
 
 
-def test_arm_takeoff_hold_and_land():
-    with VehicleProc(SYSID, speedup=4) as v:
+@pytest.mark.parametrize("neighbours", [0, 2], ids=["alone", "in-a-host"])
+def test_arm_takeoff_hold_and_land(neighbours):
+    with VehicleProc(SYSID, speedup=4, neighbours=neighbours) as v:
         conn = connect(v.port)
         v.wait_ready(conn)
         take_off(conn)

@@ -15,7 +15,7 @@ import time
 
 import pytest
 
-from gcs.links.mavlink_link import MavlinkLink
+from gcs.links.mavlink.link import MavlinkLink
 from tests.procs import VehicleProc, connect, mav, wait_msg
 
 pytestmark = pytest.mark.integration

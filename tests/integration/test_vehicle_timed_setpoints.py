@@ -74,8 +74,9 @@ def is_all(speeds: list[float], w: float) -> bool:
     return all(abs(v - w) <= TOL_W for v in speeds)
 
 
-def test_a_stamped_rotor_setpoint_acts_at_its_stamp_and_an_unstamped_attitude_on_arrival():
-    with VehicleProc(SYSID, speedup=2) as v:  # stopped by PID on exit, also on failure
+@pytest.mark.parametrize("neighbours", [0, 2], ids=["alone", "in-a-host"])
+def test_a_stamped_rotor_setpoint_acts_at_its_stamp_and_an_unstamped_attitude_on_arrival(neighbours):
+    with VehicleProc(SYSID, speedup=2, neighbours=neighbours) as v:  # stopped by PID on exit, also on failure
         conn = connect(v.port)
         try:
             _fly(v, conn)

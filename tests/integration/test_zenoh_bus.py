@@ -23,14 +23,24 @@ import numpy as np
 import pytest
 import zenoh
 
-from gcs.links.codec import (
-    Failsafe, InfoPattern, Telemetry, WireMode, encode_state_full, encode_state_limited,
+from gcs.control.info import InfoPattern
+from gcs.links.wire import (
+    Failsafe,
+    Telemetry,
+    WireMode,
+    encode_state_full,
+    encode_state_limited,
 )
-from gcs.links.command_codec import Command, CommandCode, ReplyStatus
-from gcs.links.keys import Role
-from gcs.links.zenoh_bus import (
-    BusConfig, CommandTimeout, SessionMode, ZenohBus, poll_until, to_zenoh_config,
+from gcs.links.wire.command import Command, CommandCode, ReplyStatus
+from gcs.links.zenoh.bus import (
+    BusConfig,
+    CommandTimeout,
+    SessionMode,
+    ZenohBus,
+    poll_until,
+    to_zenoh_config,
 )
+from gcs.links.zenoh.keys import Role
 
 pytestmark = pytest.mark.integration
 REPO = Path(__file__).resolve().parents[2]
@@ -41,9 +51,10 @@ DEADLINE_S = 15.0
 AGENT = r"""
 import json, signal, sys, threading, time
 import numpy as np
-from gcs.links.codec import InfoPattern, StateFull
-from gcs.links.keys import Role
-from gcs.links.zenoh_bus import BusConfig, ZenohBus
+from gcs.control.info import InfoPattern
+from gcs.links.wire import StateFull
+from gcs.links.zenoh.keys import Role
+from gcs.links.zenoh.bus import BusConfig, ZenohBus
 
 swarm, listen, connect, sysid, peer, info = sys.argv[1:7]
 sysid, peer, info = int(sysid), int(peer), InfoPattern[info]
@@ -271,9 +282,8 @@ def test_commands_are_answered_through_the_queryable(pair):
 
 def test_command_without_a_service_times_out():
     port = free_port()
-    with ZenohBus(BusConfig.loopback("lonely", port)) as bus:
-        with pytest.raises(CommandTimeout):
-            bus.send_command(Command.land(), timeout_s=0.5)
+    with ZenohBus(BusConfig.loopback("lonely", port)) as bus, pytest.raises(CommandTimeout):
+        bus.send_command(Command.land(), timeout_s=0.5)
 
 
 def test_latest_value_wins_and_counters(pair):
@@ -362,7 +372,7 @@ def test_service_status_reaches_a_late_joiner_at_once_and_follows_changes():
     """The service puts one status, then nothing: a viewer that joins afterwards has it from
     the queryable alone; a change reaches it as a put; garbage is rejected; when the service's
     token goes, the status is forgotten (a restarted service numbers from 0)."""
-    from gcs.links.status_codec import ServicePhase, make_status
+    from gcs.links.wire.status import ServicePhase, make_status
     port = free_port()
     slots = {2: (2.0, 0.0, 2.0), 3: (4.0, 0.0, 2.0)}
     first = make_status(ServicePhase.IDLE, InfoPattern.FULL, 1.0, "spiral", 1, slots, [(2, 1), (3, 2)])

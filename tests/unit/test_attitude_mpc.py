@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 
 from vehicles import frames
-from vehicles.attitude_mpc import (AttitudeMpc, AttitudeMpcConfig, AttitudeMpcFallback,
-                                   AttitudeMpcStatus)
+from vehicles.attitude_mpc import AttitudeMpc, AttitudeMpcConfig, AttitudeMpcFallback, AttitudeMpcStatus
 from vehicles.dynamics import DynamicsModel, gyro_omega, mixer_matrix
 from vehicles.params import PAPER_QUAD as P
 from vehicles.plant import Plant

@@ -11,8 +11,21 @@ import numpy as np
 import pytest
 
 from vehicles import frames
-from vehicles.autopilot import (Arm, AttitudeSetpoint, Autopilot, AutopilotConfig, CommandResult, Failsafe,
-                                FlightMode, Land, LandedState, RotorSetpoint, SetMode, Severity, Takeoff)
+from vehicles.autopilot import (
+    Arm,
+    AttitudeSetpoint,
+    Autopilot,
+    AutopilotConfig,
+    CommandResult,
+    Failsafe,
+    FlightMode,
+    Land,
+    LandedState,
+    RotorSetpoint,
+    SetMode,
+    Severity,
+    Takeoff,
+)
 from vehicles.dynamics import DynamicsModel
 from vehicles.params import PAPER_QUAD
 from vehicles.plant import Plant
@@ -142,7 +155,8 @@ def test_attitude_setpoint_with_positive_pitch_accelerates_toward_plus_x():
     sim = Sim(DynamicsModel.RIGID_BODY)
     take_off(sim)
     pitch = math.radians(10.0)
-    sp = AttitudeSetpoint(frames.euler_to_quat(0.0, pitch, 0.0), PAPER_QUAD.mass_kg * PAPER_QUAD.g_m_s2 / math.cos(pitch))
+    hover_n = PAPER_QUAD.mass_kg * PAPER_QUAD.g_m_s2
+    sp = AttitudeSetpoint(frames.euler_to_quat(0.0, pitch, 0.0), hover_n / math.cos(pitch))
     enter_offboard(sim, sp)
     sim.run(2.0, every=stream(sp))
     assert sim.ap.mode is FlightMode.OFFBOARD

@@ -8,18 +8,34 @@ import struct
 import numpy as np
 import pytest
 
-from gcs.links import codec
-from gcs.links.codec import (
-    HEADER, DecodeError, Failsafe, InfoPattern, Kind, RejectReason, StateFull, StateLimited,
-    Telemetry, WireMode, decode, encode_state_full, encode_state_limited, encode_telemetry,
+from gcs.control.info import InfoPattern
+from gcs.links.wire import (
+    HEADER,
+    DecodeError,
+    Failsafe,
+    Kind,
+    RejectReason,
+    StateFull,
+    StateLimited,
+    Telemetry,
+    WireMode,
+    decode,
+    encode_state_full,
+    encode_state_limited,
+    encode_telemetry,
     message_size,
 )
-from gcs.links.command_codec import (
-    COMMAND_FIXED, Command, CommandCode, CommandReply, ReplyStatus, encode_command,
+from gcs.links.wire.command import (
+    COMMAND_FIXED,
+    Command,
+    CommandCode,
+    CommandReply,
+    ReplyStatus,
+    encode_command,
     encode_command_reply,
 )
-from gcs.links.keys import Role, SwarmKeys, parse_agent_key, parse_alive_key
-from gcs.links.status_codec import ServicePhase, encode_service_status, make_status
+from gcs.links.wire.status import ServicePhase, encode_service_status, make_status
+from gcs.links.zenoh.keys import Role, SwarmKeys, parse_agent_key, parse_alive_key
 
 RNG = np.random.default_rng(7)
 X = RNG.normal(size=6)

@@ -2,7 +2,7 @@
 
 import pytest
 
-from gcs.links.bus_config import BusConfig
+from gcs.links.zenoh.config import BusConfig
 from mavswarm.demo import viewer_endpoint
 
 

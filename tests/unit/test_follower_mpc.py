@@ -8,10 +8,23 @@ import math
 import numpy as np
 import pytest
 
-from gcs.control.follower_mpc import (Discretisation, FollowerFallback, FollowerMpc, FollowerMpcConfig,
-                                      FollowerMpcStatus, InfoPattern, NeighbourData, NeighbourPrediction,
-                                      assumed_trajectory, attitude_setpoint_from_u_tr,
-                                      leader_translational_plan, transition_matrices)
+from gcs.control.follower_mpc import (
+    Discretisation,
+    FollowerFallback,
+    FollowerFormulation,
+    FollowerMpc,
+    FollowerMpcConfig,
+    FollowerMpcStatus,
+    InfoPattern,
+    NeighbourData,
+    NeighbourPrediction,
+    QpBackend,
+    SeparationConfig,
+    assumed_trajectory,
+    attitude_setpoint_from_u_tr,
+    leader_translational_plan,
+    transition_matrices,
+)
 from gcs.control.formation import Formation, paper_formation, v_formation
 from gcs.control.references import LineReference
 from vehicles.frames import quat_to_euler
@@ -22,13 +35,19 @@ BOX = feasible_accel_box(PAPER_QUAD)
 T = 0.3
 
 
+def _cfg(**kw) -> FollowerMpcConfig:
+    """The paper's formulation (the double integrator is the model these tests check against)."""
+    kw.setdefault("formulation", FollowerFormulation.PAPER)
+    return FollowerMpcConfig(**kw)
+
+
 def _nd(sysid: int, x, plan, t_s: float = 0.0) -> NeighbourData:
     return NeighbourData(sysid, np.asarray(x, float), np.asarray(plan, float), t_s)
 
 
 def simulate(formation: Formation, info: InfoPattern, prediction=NeighbourPrediction.ZERO_INPUT,
              duration_s: float = 30.0, leader_start=None, followers_start=None, warm_start: bool = True,
-             discretisation=Discretisation.ZERO_ORDER_HOLD):
+             discretisation=Discretisation.ZERO_ORDER_HOLD, backend=QpBackend.DAQP):
     """Synchronous loop of ideal double integrators (exact ZOH at T): every agent solves at k
     with what its neighbours published at k-1. The leader either rides line (27) exactly
     (``leader_start=None``, zero plan) or is itself a double integrator starting at rest at
@@ -36,8 +55,8 @@ def simulate(formation: Formation, info: InfoPattern, prediction=NeighbourPredic
     Returns (t_s, {follower: error_m per step}, total osqp iterations)."""
     ref = LineReference()
     a, b = transition_matrices(T, Discretisation.ZERO_ORDER_HOLD)  # the "real" vehicles
-    cfg = FollowerMpcConfig(info=info, prediction=prediction, warm_start=warm_start,
-                            discretisation=discretisation)
+    cfg = _cfg(info=info, prediction=prediction, warm_start=warm_start,
+                            discretisation=discretisation, formulation=FollowerFormulation.PAPER, backend=backend)
     mpcs = {i: FollowerMpc(PAPER_QUAD, formation.offsets(i), cfg) for i in formation.followers}
     x = {i: np.r_[followers_start[i] if followers_start else formation.slot(i) + [0.5, -0.5, -1.0], np.zeros(3)]
          for i in formation.followers}
@@ -46,7 +65,9 @@ def simulate(formation: Formation, info: InfoPattern, prediction=NeighbourPredic
     if leader_start is None:
         x[1] = np.r_[ref.sample(0.0).p_enu_m, ref.sample(0.0).v_enu_m_s]
     else:
-        lead_mpc = FollowerMpc(PAPER_QUAD, {200: np.zeros(3)}, FollowerMpcConfig(info=InfoPattern.FULL))
+        lead_mpc = FollowerMpc(PAPER_QUAD, {200: np.zeros(3)},
+                               _cfg(info=InfoPattern.FULL, formulation=FollowerFormulation.PAPER,
+                                                 separation=SeparationConfig(enabled=False)))
         x[1] = np.r_[np.asarray(leader_start, float), np.zeros(3)]
     plans = {i: np.zeros((n, 3)) for i in x}
     published = {i: NeighbourData.publish(i, x[i], plans[i], -T, info) for i in x}
@@ -79,7 +100,7 @@ def simulate(formation: Formation, info: InfoPattern, prediction=NeighbourPredic
 
 
 def time_to_formation(t_s: np.ndarray, err_m: np.ndarray, threshold_m: float = 0.1) -> float | None:
-    """DESIGN.md section 7: the first time after which the error stays below the threshold."""
+    """docs/metrics.md: the first time after which the error stays below the threshold."""
     above = np.nonzero(err_m >= threshold_m)[0]
     if above.size == 0:
         return float(t_s[0])
@@ -133,7 +154,7 @@ def _z_reachable(x0: np.ndarray, n: int) -> np.ndarray:
 @pytest.mark.parametrize("info", list(InfoPattern))
 def test_constraints_hold_on_random_problems(info) -> None:
     rng = np.random.default_rng(7)
-    mpc = FollowerMpc(PAPER_QUAD, {1: [2, 0, 2], 3: [4, 0, -3]}, FollowerMpcConfig(info=info))
+    mpc = FollowerMpc(PAPER_QUAD, {1: [2, 0, 2], 3: [4, 0, -3]}, _cfg(info=info))
     for _ in range(200):
         x0 = np.r_[rng.uniform(-5, 5, 2), rng.uniform(0, 4), rng.uniform(-2, 2, 3)]
         nbs = {j: _nd(j, np.r_[rng.uniform(-8, 8, 3), rng.uniform(-2, 2, 3)],
@@ -149,7 +170,7 @@ def test_constraints_hold_on_random_problems(info) -> None:
 
 
 def test_ground_start_and_falling_below_ground_stay_feasible() -> None:
-    mpc = FollowerMpc(PAPER_QUAD, {1: [0, 0, -3]}, FollowerMpcConfig())  # a target under ground
+    mpc = FollowerMpc(PAPER_QUAD, {1: [0, 0, -3]}, _cfg())  # a target under ground
     leader = {1: _nd(1, np.zeros(6), np.zeros((10, 3)))}
     on_ground = mpc.solve(np.zeros(6), leader)
     assert on_ground.status is FollowerMpcStatus.SOLVED
@@ -160,14 +181,14 @@ def test_ground_start_and_falling_below_ground_stay_feasible() -> None:
 
 
 # --- the state set X_tr: a box on the predicted velocities ------------------------------------
-V_XY, V_Z = FollowerMpcConfig().v_xy_max_m_s, FollowerMpcConfig().v_z_max_m_s
+V_XY, V_Z = _cfg().v_xy_max_m_s, _cfg().v_z_max_m_s
 V_MAX = np.array([V_XY, V_XY, V_Z])
 
 
 @pytest.mark.parametrize("info", list(InfoPattern))
 def test_velocity_bound_holds_on_random_problems(info) -> None:
     rng = np.random.default_rng(11)
-    mpc = FollowerMpc(PAPER_QUAD, {1: [2, 0, 2], 3: [4, 0, -3]}, FollowerMpcConfig(info=info))
+    mpc = FollowerMpc(PAPER_QUAD, {1: [2, 0, 2], 3: [4, 0, -3]}, _cfg(info=info))
     fastest = np.zeros(3)
     for _ in range(200):
         x0 = np.r_[rng.uniform(-30, 30, 2), rng.uniform(0, 20), rng.uniform(-V_MAX, V_MAX)]  # inside X_tr
@@ -185,7 +206,7 @@ def test_velocity_bound_holds_on_random_problems(info) -> None:
 
 @pytest.mark.parametrize("v0", [[10.0, 0.0, 0.0], [-7.0, 8.0, -3.0], [0.0, 0.0, 4.0]])
 def test_start_above_the_bound_is_feasible_and_brakes(v0) -> None:
-    mpc = FollowerMpc(PAPER_QUAD, {1: [2, 0, 2]}, FollowerMpcConfig())
+    mpc = FollowerMpc(PAPER_QUAD, {1: [2, 0, 2]}, _cfg())
     v0 = np.asarray(v0)
     target = 40.0 * np.sign(v0)  # ahead: the cost alone would keep going
     leader = {1: _nd(1, np.r_[target[:2] - [2, 0], 20.0 + target[2] - 2, 0, 0, 0], np.zeros((10, 3)))}
@@ -223,13 +244,13 @@ def _far_start_loop(cfg: FollowerMpcConfig, start) -> tuple[np.ndarray, np.ndarr
 
 def test_large_offset_converges_within_the_bound() -> None:
     start = [30.0, -20.0, 12.0]
-    xs, err = _far_start_loop(FollowerMpcConfig(), start)
+    xs, err = _far_start_loop(_cfg(), start)
     assert np.all(np.abs(xs[:, 3:6]) <= V_MAX + 1e-3), np.abs(xs[:, 3:6]).max(axis=0)
     assert xs[:, 0].min() > -0.5 and xs[:, 1].max() < 0.5 and xs[:, 2].min() > 1.5  # little overshoot
     assert err[-1] < 1e-3
     assert time_to_formation(T * np.arange(err.size), err) is not None
     # Without X_tr the same start reaches ~8 m/s and overshoots by metres: what the bound prevents.
-    free, _ = _far_start_loop(FollowerMpcConfig(v_xy_max_m_s=math.inf, v_z_max_m_s=math.inf), start)
+    free, _ = _far_start_loop(_cfg(v_xy_max_m_s=math.inf, v_z_max_m_s=math.inf), start)
     assert np.abs(free[:, 3]).max() > 2.0 * V_XY and free[:, 0].min() < -2.0
 
 
@@ -237,8 +258,8 @@ def test_speed_bounds_are_validated() -> None:
     for bad in (0.0, -1.0, math.nan, True, "3"):
         for name in ("v_xy_max_m_s", "v_z_max_m_s"):
             with pytest.raises(ValueError, match=name):
-                FollowerMpcConfig(**{name: bad})
-    assert FollowerMpcConfig(v_xy_max_m_s=math.inf).v_xy_max_m_s == math.inf  # inf drops the bound
+                _cfg(**{name: bad})
+    assert _cfg(v_xy_max_m_s=math.inf).v_xy_max_m_s == math.inf  # inf drops the bound
 
 
 # --- neighbour predictions, eq. (16)-(17) ---------------------------------------------------
@@ -256,7 +277,7 @@ def _rollout(x0, inputs, disc):
 
 @pytest.mark.parametrize("disc", list(Discretisation))
 def test_full_prediction_is_eq_16_17(disc) -> None:
-    cfg = FollowerMpcConfig(info=InfoPattern.FULL, discretisation=disc)
+    cfg = _cfg(info=InfoPattern.FULL, discretisation=disc)
     a, b = transition_matrices(T, disc)
     start = a @ X_J + b @ PLAN_J[0]  # g(x_j(k-1), u_j*(k-1)), errata 4
     inputs = [PLAN_J[h + 1] for h in range(9)] + [PLAN_J[9]]  # h = 0..N-2 shifted, last repeated
@@ -264,7 +285,7 @@ def test_full_prediction_is_eq_16_17(disc) -> None:
 
 
 def test_full_prediction_by_hand_zoh() -> None:
-    cfg = FollowerMpcConfig(info=InfoPattern.FULL, horizon=2, sample_s=0.5)
+    cfg = _cfg(info=InfoPattern.FULL, horizon=2, sample_s=0.5)
     traj = assumed_trajectory(_nd(1, [0, 0, 0, 1, 0, 0], [[2, 0, 0], [4, 0, 0]]), cfg)
     # start: p = 0 + 0.5*1 + 0.125*2 = 0.75, v = 1 + 0.5*2 = 2; then u = 4 (the shifted plan),
     # then u = 4 again (its last stage repeated): p += 0.5 v + 0.125*4, v += 2.
@@ -274,7 +295,7 @@ def test_full_prediction_by_hand_zoh() -> None:
 
 @pytest.mark.parametrize("prediction", list(NeighbourPrediction))
 def test_limited_predictions(prediction) -> None:
-    cfg = FollowerMpcConfig(info=InfoPattern.LIMITED, prediction=prediction)
+    cfg = _cfg(info=InfoPattern.LIMITED, prediction=prediction)
     disc = Discretisation.ZERO_ORDER_HOLD
     a, b = transition_matrices(T, disc)
     start = a @ X_J + b @ PLAN_J[0]
@@ -285,7 +306,7 @@ def test_limited_predictions(prediction) -> None:
 
 
 def test_prediction_age_follows_stamps() -> None:
-    cfg = FollowerMpcConfig(info=InfoPattern.FULL)
+    cfg = _cfg(info=InfoPattern.FULL)
     data = _nd(1, X_J, PLAN_J)
     np.testing.assert_allclose(assumed_trajectory(data, cfg, age_steps=0)[0], X_J)
     two = assumed_trajectory(data, cfg, age_steps=2)
@@ -293,7 +314,7 @@ def test_prediction_age_follows_stamps() -> None:
 
 
 def test_solve_with_stamps_matches_the_one_sample_default() -> None:
-    cfg = FollowerMpcConfig(info=InfoPattern.FULL)
+    cfg = _cfg(info=InfoPattern.FULL)
     data = {1: _nd(1, X_J, 0.5 * PLAN_J, t_s=6.0)}
     x0 = np.array([0.0, 1.0, 2.0, 0.0, 0.0, 0.0])
     default = FollowerMpc(PAPER_QUAD, {1: [2, 0, 2]}, cfg).solve(x0, data)
@@ -306,7 +327,7 @@ def test_solve_with_stamps_matches_the_one_sample_default() -> None:
 @pytest.mark.parametrize("info", list(InfoPattern))
 def test_solve_uses_the_assumed_trajectory(info) -> None:
     """With almost free inputs, a follower starting on its target copies the assumed inputs."""
-    cfg = FollowerMpcConfig(info=info, r=1e-7, prediction=NeighbourPrediction.CONSTANT_INPUT)
+    cfg = _cfg(info=info, r=1e-7, prediction=NeighbourPrediction.CONSTANT_INPUT)
     d = np.array([1.0, -2.0, 3.0])
     data = _nd(1, X_J, 0.5 * PLAN_J)
     traj = assumed_trajectory(data, cfg)
@@ -316,7 +337,7 @@ def test_solve_uses_the_assumed_trajectory(info) -> None:
 
 # --- fallbacks and bad input ----------------------------------------------------------------
 def test_failed_solve_falls_back_to_shifted_plan_then_hover() -> None:
-    mpc = FollowerMpc(PAPER_QUAD, {1: [2, 0, 2]}, FollowerMpcConfig())
+    mpc = FollowerMpc(PAPER_QUAD, {1: [2, 0, 2]}, _cfg())
     leader = {1: _nd(1, np.zeros(6), np.zeros((10, 3)))}
     good = mpc.solve(np.array([1.0, 0, 0, 0, 0, 0]), leader)
     assert good.fallback is FollowerFallback.NONE
@@ -328,12 +349,12 @@ def test_failed_solve_falls_back_to_shifted_plan_then_hover() -> None:
         np.testing.assert_allclose(bad.u_tr, good.plan[k])
     last = mpc.solve(np.array([2.0, 0.3, 0, 0.5, 0, 0]), leader)
     assert last.fallback is FollowerFallback.HOVER and np.all(last.plan == 0.0)
-    fresh = FollowerMpc(PAPER_QUAD, {1: [2, 0, 2]}, FollowerMpcConfig(max_iter=1))
+    fresh = FollowerMpc(PAPER_QUAD, {1: [2, 0, 2]}, _cfg(max_iter=1))
     assert fresh.solve(np.array([1.0, 0, 0, 0, 0, 0]), leader).fallback is FollowerFallback.HOVER
 
 
 def test_missing_neighbour_and_bad_state_raise() -> None:
-    mpc = FollowerMpc(PAPER_QUAD, {1: [2, 0, 2], 3: [4, 0, 0]}, FollowerMpcConfig())
+    mpc = FollowerMpc(PAPER_QUAD, {1: [2, 0, 2], 3: [4, 0, 0]}, _cfg())
     with pytest.raises(ValueError, match="neighbour 3"):
         mpc.solve(np.zeros(6), {1: _nd(1, np.zeros(6), np.zeros((10, 3)))})
     with pytest.raises(ValueError, match="x_tr"):
@@ -345,7 +366,7 @@ def test_missing_neighbour_and_bad_state_raise() -> None:
 
 
 def test_set_offsets_validates_and_matches_a_fresh_build() -> None:
-    cfg = FollowerMpcConfig()
+    cfg = _cfg(separation=SeparationConfig(enabled=False))  # its linearisation depends on the last plan
     nbs = {1: _nd(1, [0, 0, 1, 0.2, 0, 0], np.full((10, 3), 0.1)), 3: _nd(3, [4, 1, 3, 0, 0.1, 0], np.zeros((10, 3)))}
     x0 = np.array([1.0, 0.5, 0.5, 0.0, 0.0, 0.0])
     mpc = FollowerMpc(PAPER_QUAD, {1: [2, 0, 2]}, cfg)

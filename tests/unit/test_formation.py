@@ -7,8 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from gcs.control.formation import (Formation, FormationEdge, formation_from_slots, paper_formation,
-                                   v_formation)
+from gcs.control.formation import Formation, FormationEdge, formation_from_slots, paper_formation, v_formation
 
 
 def test_paper_formation_matches_example_one() -> None:

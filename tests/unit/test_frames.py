@@ -1,4 +1,4 @@
-"""Frames: round trips and sign checks (DESIGN.md section 2)."""
+"""Frames: round trips and sign checks (docs/mavlink.md, "Frames")."""
 
 import math
 
@@ -80,3 +80,22 @@ def test_bad_quaternion_is_rejected():
         frames.quat_normalize([0.0, 0.0, 0.0, 0.0])
     with pytest.raises(ValueError):
         frames.quat_normalize([float("nan"), 0.0, 0.0, 1.0])
+
+
+def test_row_conversions_equal_the_single_ones():
+    """The (N, k) forms used for the telemetry of many vehicles at once."""
+    rng = np.random.default_rng(7)
+    eul = np.column_stack([rng.uniform(-1.4, 1.4, 200), rng.uniform(-1.4, 1.4, 200), rng.uniform(-4, 4, 200)])
+    q = frames.rows_euler_to_quat(eul)
+    for e, qr in zip(eul, q):
+        assert np.allclose(qr, frames.euler_to_quat(*e), atol=1e-12)
+    back = frames.rows_quat_to_euler(q)
+    ned_q = frames.rows_quat_enu_flu_to_ned_frd(q)
+    ned_e = frames.rows_euler_enu_to_ned(eul)
+    for e, qr, b, nq, ne in zip(eul, q, back, ned_q, ned_e):
+        assert np.allclose(b, frames.quat_to_euler(qr), atol=1e-9)
+        assert np.allclose(nq, frames.quat_enu_flu_to_ned_frd(qr), atol=1e-12)
+        assert np.allclose(ne, frames.euler_enu_to_ned(*e), atol=1e-9)
+    v = rng.normal(size=(5, 3))
+    assert np.allclose(frames.rows_enu_to_ned(v), [frames.enu_to_ned(r) for r in v])
+    assert np.allclose(frames.rows_flu_to_frd(v), [frames.flu_to_frd(r) for r in v])

@@ -11,9 +11,18 @@ import dataclasses
 import numpy as np
 import pytest
 
-from gcs.control.leader_nmpc import (Discretisation, Fallback, LeaderMpc, LeaderMpcConfig,
-                                     LeaderMpcResult, LeaderMpcStatus, LeaderScheme,
-                                     available_schemes, run_closed_loop, time_to_track)
+from gcs.control.leader_nmpc import (
+    Discretisation,
+    Fallback,
+    LeaderMpc,
+    LeaderMpcConfig,
+    LeaderMpcResult,
+    LeaderMpcStatus,
+    LeaderScheme,
+    available_schemes,
+    run_closed_loop,
+    time_to_track,
+)
 from gcs.control.references import LineReference, SpiralReference
 from vehicles.dynamics import DynamicsModel
 from vehicles.params import PAPER_QUAD
@@ -46,7 +55,7 @@ def _const_ref(p, yaw=0.0) -> np.ndarray:
 def test_defaults_are_example_one():
     cfg = LeaderMpcConfig()
     assert (cfg.sample_s, cfg.horizon, cfg.rk4_substeps) == (0.3, 10, 1)
-    assert cfg.scheme is LeaderScheme.RTI_OSQP and cfg.discretisation is Discretisation.RK4
+    assert cfg.scheme is LeaderScheme.RTI_DAQP and cfg.discretisation is Discretisation.RK4
     assert cfg.q_diag == (1.0,) * 6 and cfg.p_diag == (1.0,) * 6 and cfg.r_diag == (1e-5,) * 4
     assert abs(U_E - 557.14) < 0.01
 
@@ -98,7 +107,8 @@ def test_hover_is_an_equilibrium(rti):
     np.testing.assert_allclose(res.plan_x[:, 0:3], np.tile(x0[0:3], (N + 1, 1)), atol=1e-6)
 
 
-@pytest.mark.parametrize("scheme", [LeaderScheme.RTI_OSQP, LeaderScheme.SQP_OSQP, LeaderScheme.IPOPT])
+@pytest.mark.parametrize("scheme", [LeaderScheme.RTI_DAQP, LeaderScheme.SQP_DAQP, LeaderScheme.RTI_OSQP,
+                                    LeaderScheme.SQP_OSQP, LeaderScheme.IPOPT])
 def test_constraints_hold_on_random_feasible_problems(scheme):
     """Rotor speeds always in [0, 600]; predicted heights >= 0 (soft: a bounded violation)."""
     mpc = LeaderMpc(PAPER_QUAD, LeaderMpcConfig(scheme=scheme))
@@ -116,6 +126,7 @@ def test_constraints_hold_on_random_feasible_problems(scheme):
         assert np.all(res.u_rad_s == res.plan_u[0])
         tol = 1e-6 if scheme is LeaderScheme.IPOPT else 0.05
         assert res.plan_x[1:, 2].min() >= -tol
+        assert np.abs(res.plan_x[1:, 3:5]).max() <= mpc.tilt_max_rad + tol
         np.testing.assert_allclose(res.plan_x, mpc.predict(x0, res.plan_u), atol=1e-9)
 
 
@@ -211,7 +222,7 @@ def test_result_is_frozen(rti):
 def test_time_to_track():
     t = np.arange(1, 6) * 1.0
     assert time_to_track(t, np.array([1.0, 0.05, 0.2, 0.05, 0.01]), 0.1) == 4.0
-    assert time_to_track(t, np.full(5, 0.01), 0.1) == 0.0
+    assert time_to_track(t, np.full(5, 0.01), 0.1) == 1.0  # below from the first sample: its time
     assert time_to_track(t, np.full(5, 1.0), 0.1) is None
 
 
@@ -227,11 +238,38 @@ def test_closed_loop_examples(name, reference, start_x_m):
     assert run.u_rad_s.min() >= 0.0 and run.u_rad_s.max() <= 600.0
     assert run.z_min_m >= -0.01
     assert run.fallbacks == 0
+    assert run.cold == 0  # the warm-up (prepare) was the only cold solve
     assert run.time_to_track_s is not None and run.time_to_track_s < 10.0
 
 
+def test_prepare_makes_the_first_solve_warm():
+    mpc = LeaderMpc(PAPER_QUAD)
+    x0, y_ref = _hover_state((2.0, 0.0, 0.0)), LineReference().stacked(0.0, T, N)
+    warm_up = mpc.prepare(x0, y_ref)
+    assert warm_up.cold and warm_up.iterations > 1 and warm_up.fallback is None
+    first = mpc.solve(x0, y_ref)
+    assert not first.cold and first.iterations == 1 and not first.reseeded
+    np.testing.assert_allclose(first.plan_u, warm_up.plan_u, atol=0.5)  # the same sample, converged
+
+
+@pytest.mark.parametrize("scheme", [LeaderScheme.RTI_DAQP, LeaderScheme.SQP_DAQP])
+def test_a_yaw_turn_on_the_ground_needs_no_fallback(scheme):
+    """The README's spiral (r = 6 m, yaw pi/2) from rest on the ground at its start: the
+    vehicle bumps the ground while turning (the plant levels and stops it, the model does not
+    know), the shifted plan is then worse than hover and is reseeded, never a cold restart.
+    (osqp's ADMM does not converge on this ill-conditioned QP within its iterations: that is
+    why daqp is the default.)"""
+    mpc = LeaderMpc(PAPER_QUAD, LeaderMpcConfig(scheme=scheme))
+    x0 = np.zeros(12)
+    x0[0] = 6.0
+    run = run_closed_loop(mpc, SpiralReference(radius_m=6.0), x0, 12.0, plant_dt_s=PLANT_DT)
+    assert run.fallbacks == 0 and run.cold == 0
+    assert run.error_m[-1] < 0.01
+    assert np.degrees(mpc.tilt_max_rad) == pytest.approx(25.0)
+
+
 def test_every_available_scheme_is_buildable():
-    assert LeaderScheme.RTI_OSQP in available_schemes()
+    assert {LeaderScheme.RTI_DAQP, LeaderScheme.RTI_OSQP} <= set(available_schemes())
     for scheme in available_schemes():
         mpc = LeaderMpc(PAPER_QUAD, LeaderMpcConfig(scheme=scheme))
         res = mpc.solve(_hover_state(), _const_ref((0.5, 0.0, 2.0)))

@@ -1,4 +1,4 @@
-"""gcs.links.mavlink_peek on frames pymavlink itself encodes (v2, v2 signed, v1, several, cut)."""
+"""gcs.links.mavlink.peek on frames pymavlink itself encodes (v2, v2 signed, v1, several, cut)."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ import os
 import pytest
 
 os.environ["MAVLINK20"] = "1"
-from pymavlink.dialects.v20 import common as mav  # noqa: E402
+from pymavlink.dialects.v20 import common as mav
 
-from gcs.links.mavlink_peek import split_frames  # noqa: E402
+from gcs.links.mavlink.peek import split_frames
 
 
 def _encoder(sysid: int = 7, signed: bool = False) -> mav.MAVLink:

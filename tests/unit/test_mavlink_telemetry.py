@@ -1,4 +1,4 @@
-"""gcs.links.mavlink_telemetry: PX4 mode numbers, ENU decoding and the sim-clock estimator."""
+"""gcs.links.mavlink.telemetry: PX4 mode numbers, ENU decoding and the sim-clock estimator."""
 
 from __future__ import annotations
 
@@ -7,8 +7,13 @@ import math
 import numpy as np
 import pytest
 
-from gcs.links.mavlink_telemetry import (
-    FlightMode, LandedState, SimClockEstimator, TelemetryStore, mode_from_custom_mode, parse_flight_mode,
+from gcs.links.mavlink.telemetry import (
+    FlightMode,
+    LandedState,
+    SimClockEstimator,
+    TelemetryStore,
+    mode_from_custom_mode,
+    parse_flight_mode,
     px4_main_sub,
 )
 from vehicles import frames

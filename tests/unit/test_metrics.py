@@ -1,4 +1,4 @@
-"""metrics.json from a run log: the DESIGN.md section 7 keys and meanings."""
+"""metrics.json from a run log: the docs/metrics.md keys and meanings."""
 
 import json
 import math
@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from gcs.metrics import compute_metrics, time_to_converge, write_metrics
+from gcs.metrics import compute_metrics, min_separation, time_to_converge, write_metrics
 from gcs.runlog import COLUMNS, RunLogWriter, read_run_log
 
 
@@ -62,3 +62,20 @@ def test_an_interrupted_log_keeps_its_complete_rows(tmp_path):
 def test_a_row_missing_columns_is_refused(tmp_path):
     with RunLogWriter(tmp_path / "r.csv") as log, pytest.raises(ValueError, match="lacks"):
         log.write({"t_s": 0.0})
+
+
+def test_min_separation_names_the_pair_and_finds_a_pass_between_samples(tmp_path):
+    """Two vehicles cross at 2 m/s each, 0.2 m apart, half-way between two logged rows."""
+    path = tmp_path / "run.csv"
+    with RunLogWriter(path) as log:
+        for k in range(6):
+            t = 0.3 * k
+            log.write(_row(t, 1, "leader", 0.0) | {"x_m": 10.0, "y_m": 10.0})
+            for sysid, x0, vx, y in ((2, -2.7, 2.0, 0.1), (3, 2.7, -2.0, -0.1)):
+                log.write(_row(t, sysid, "follower", 0.0) | {"x_m": x0 + vx * t, "vx_m_s": vx, "y_m": y})
+            log.flush_step()
+    m = compute_metrics(read_run_log(path), scenario="x", info="full", duration_s=1.5)
+    assert m["min_separation_pair"] == [2, 3]
+    assert m["min_separation_m"] == pytest.approx(0.2, abs=0.01)  # the rows alone say 0.63 m
+    assert m["min_separation_t_s"] == pytest.approx(1.35, abs=0.02)
+    assert min_separation(read_run_log(path))["min_separation_m"] == m["min_separation_m"]

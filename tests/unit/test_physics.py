@@ -9,8 +9,7 @@ from vehicles import dynamics
 from vehicles.dynamics import DynamicsModel
 from vehicles.params import PAPER_QUAD, QuadParams
 from vehicles.plant import Plant
-from vehicles.translational import (accel_from_attitude_thrust, attitude_thrust_from_accel,
-                                    feasible_accel_box)
+from vehicles.translational import accel_from_attitude_thrust, attitude_thrust_from_accel, feasible_accel_box
 
 P = PAPER_QUAD
 DT = 0.004

@@ -7,8 +7,13 @@ import math
 import numpy as np
 import pytest
 
-from gcs.control.references import (FigureEightReference, HoverReference, LineReference, SpiralReference,
-                                    WaypointReference)
+from gcs.control.references import (
+    FigureEightReference,
+    HoverReference,
+    LineReference,
+    SpiralReference,
+    WaypointReference,
+)
 
 WAYPOINTS = WaypointReference(times_s=(0.0, 2.0, 5.0, 9.0),
                               points_enu_m=((0, 0, 0), (2, 0, 1), (2, 3, 1), (-1, 3, 4)))

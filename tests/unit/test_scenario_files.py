@@ -54,3 +54,23 @@ def test_builtins_and_the_big_swarm():
     assert any(e.neighbour != 1 for e in big.formation.edges)  # follower-follower edges
     with pytest.raises(ValueError, match="unknown scenario"):
         resolve_scenario("circle")
+
+
+def test_slots_closer_than_d_safe_are_refused_with_the_file_and_agents(tmp_path):
+    two = GOOD + "[[vehicle]]\nsysid = 3\nposition = [3.0, 0.0, 0.0]\n" \
+                 "[[edge]]\nfollower = 3\nneighbour = 1\noffset = [1.5, 0.0, 1.0]\n"
+    path = write(tmp_path, two)
+    with pytest.raises(ValueError, match=r"s\.toml: the slots of agents 2 and 3 are 0\.50 m apart.*d_safe = 0\.90 m"):
+        load_scenario(path)
+    assert load_scenario(write(tmp_path, "d_safe_m = 0.4\n" + two)).d_safe_m == 0.4  # unless asked for
+    with pytest.raises(ValueError, match="d_safe_m must be a number > 0"):
+        load_scenario(write(tmp_path, "d_safe_m = -1.0\n" + GOOD))
+    with pytest.raises(ValueError, match="the slots of agents 1 and 2"):  # the leader's slot counts too
+        load_scenario(write(tmp_path, GOOD.replace("offset = [1.0, 0.0, 1.0]", "offset = [0.3, 0.0, 0.3]")))
+
+
+def test_swap_puts_each_follower_in_the_others_slot():
+    sc = builtin_scenario("swap")
+    for i, j in ((2, 3), (3, 2)):
+        start = sc.start_of(i).p_enu_m
+        assert list(start) == (sc.start_of(1).p_enu_m + sc.formation.slot(j)).tolist()

@@ -7,8 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from sitl.scenarios import (ScenarioName, VehicleStart, grid_starts, load_starts_toml,
-                            resolve_starts, scenario_starts)
+from sitl.scenarios import ScenarioName, VehicleStart, grid_starts, load_starts_toml, resolve_starts, scenario_starts
 
 
 def test_example_one_line_starts():

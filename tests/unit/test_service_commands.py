@@ -1,15 +1,14 @@
-"""The formation service's command rules (gcs.service_commands.decide): accept and refuse."""
+"""The formation service's command rules (gcs.service.commands.decide): accept and refuse."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from gcs.control.follower_mpc import InfoPattern
 from gcs.control.formation import paper_formation, v_formation
-from gcs.links.codec import InfoPattern as WireInfo
-from gcs.links.command_codec import Command, ReplyStatus
-from gcs.service_commands import ActionKind, CommandContext, Phase, decide
+from gcs.control.info import InfoPattern
+from gcs.links.wire.command import Command, ReplyStatus
+from gcs.service.commands import ActionKind, CommandContext, Phase, decide
 
 
 def ctx(formation=None, leader_z=2.0, on_ground=True):
@@ -26,7 +25,7 @@ def ctx(formation=None, leader_z=2.0, on_ground=True):
     (Phase.RUNNING, Command.land(), Phase.LANDING, ActionKind.LAND),
     (Phase.FINISHED, Command.land(), Phase.LANDING, ActionKind.LAND),
     (Phase.LANDING, Command.disarm(), Phase.IDLE, ActionKind.DISARM),
-    (Phase.HELD, Command.set_info_pattern(WireInfo.LIMITED), Phase.HELD, ActionKind.SET_INFO),
+    (Phase.HELD, Command.set_info_pattern(InfoPattern.LIMITED), Phase.HELD, ActionKind.SET_INFO),
 ])
 def test_accepted_in_the_right_phase(phase, cmd, next_phase, action):
     d = decide(phase, cmd, ctx())
@@ -41,12 +40,46 @@ def test_accepted_in_the_right_phase(phase, cmd, next_phase, action):
     (Phase.RUNNING, Command.resume()),
     (Phase.IDLE, Command.land()),
     (Phase.RUNNING, Command.arm_all()),
-    (Phase.LANDING, Command.set_info_pattern(WireInfo.LIMITED)),
+    (Phase.LANDING, Command.set_info_pattern(InfoPattern.LIMITED)),
 ])
 def test_refused_in_the_wrong_phase(phase, cmd):
     d = decide(phase, cmd, ctx())
     assert d.status is ReplyStatus.REFUSED and d.action is None
     assert d.phase is phase and cmd.code.name in d.message and phase.name in d.message
+
+
+@pytest.mark.parametrize("phase, on_ground, again", [
+    (Phase.IDLE, True, False), (Phase.ARMED, True, False), (Phase.ARMED, False, False),
+    (Phase.FINISHED, False, True),  # hovering where the run ended: flies it again from there
+    (Phase.FINISHED, True, True),  # --land-at-end landed them: takes off again
+    (Phase.HELD, False, True),  # paused: START runs it from t = 0 (RESUME continues)
+    (Phase.LANDING, True, True),  # touched down (disarmed or not yet): takes off again
+])
+def test_start_runs_the_scenario_from_every_phase_where_it_makes_sense(phase, on_ground, again):
+    d = decide(phase, Command.start(), ctx(on_ground=on_ground))
+    assert d.accepted, d.message
+    assert d.phase is Phase.RUNNING and d.action.kind is ActionKind.START
+    assert ("again from its t = 0" in d.message) is again
+    assert ("from the ground" if on_ground else "from where the vehicles are") in d.message
+
+
+def test_start_while_landing_in_the_air_is_refused():
+    d = decide(Phase.LANDING, Command.start(), ctx(on_ground=False))
+    assert not d.accepted and d.phase is Phase.LANDING and d.action is None
+    assert d.message.startswith("START refused while LANDING") and "touchdown" in d.message
+
+
+def test_start_again_refused_when_agents_live_elsewhere():
+    f = paper_formation()
+    first = decide(Phase.IDLE, Command.start(), CommandContext(f, InfoPattern.FULL, 0.0, True, agents_here=(1,)))
+    assert first.accepted  # the first run of a spread swarm: its follower processes wait for it
+    d = decide(Phase.FINISHED, Command.start(), CommandContext(f, InfoPattern.FULL, 2.0, False, agents_here=(1,)))
+    assert not d.accepted and "restart the swarm" in d.message
+
+
+def test_start_while_running_is_refused():
+    d = decide(Phase.RUNNING, Command.start(), ctx())
+    assert not d.accepted and "START refused in phase RUNNING" in d.message
 
 
 def test_disarm_in_the_air_is_refused():
@@ -80,7 +113,7 @@ def test_set_speedup_refused_when_agents_live_elsewhere():
 
 
 def test_set_info_pattern_maps_the_wire_enum():
-    d = decide(Phase.IDLE, Command.set_info_pattern(WireInfo.LIMITED), ctx())
+    d = decide(Phase.IDLE, Command.set_info_pattern(InfoPattern.LIMITED), ctx())
     assert d.action.info is InfoPattern.LIMITED and d.action.from_step is None  # not running: at once
 
 
@@ -88,8 +121,8 @@ def _running(followers_here=(), switch_at=(12, 4.5)):
     return CommandContext(paper_formation(), InfoPattern.FULL, 2.0, False, followers_here, switch_at=switch_at)
 
 
-@pytest.mark.parametrize("wire, info, kind", [(WireInfo.LIMITED, InfoPattern.LIMITED, "StateLimited"),
-                                              (WireInfo.FULL, InfoPattern.FULL, "StateFull")])
+@pytest.mark.parametrize("wire, info, kind", [(InfoPattern.LIMITED, InfoPattern.LIMITED, "StateLimited"),
+                                              (InfoPattern.FULL, InfoPattern.FULL, "StateFull")])
 def test_set_info_pattern_while_running_names_the_step(wire, info, kind):
     d = decide(Phase.RUNNING, Command.set_info_pattern(wire), _running(followers_here=(2, 3)))
     assert d.accepted and d.phase is Phase.RUNNING, d.message
@@ -98,15 +131,15 @@ def test_set_info_pattern_while_running_names_the_step(wire, info, kind):
 
 
 def test_set_info_pattern_while_running_refused_when_followers_live_elsewhere():
-    d = decide(Phase.RUNNING, Command.set_info_pattern(WireInfo.LIMITED), _running(followers_here=(2,)))
+    d = decide(Phase.RUNNING, Command.set_info_pattern(InfoPattern.LIMITED), _running(followers_here=(2,)))
     assert not d.accepted and d.action is None and d.phase is Phase.RUNNING
     assert "flies followers [2] of [2, 3]" in d.message and "old pattern" in d.message
-    d = decide(Phase.HELD, Command.set_info_pattern(WireInfo.LIMITED), _running(followers_here=(2,)))
+    d = decide(Phase.HELD, Command.set_info_pattern(InfoPattern.LIMITED), _running(followers_here=(2,)))
     assert d.accepted  # not running: each process switches on its own before RESUME
 
 
 def test_set_info_pattern_while_running_before_the_first_step_is_refused():
-    d = decide(Phase.RUNNING, Command.set_info_pattern(WireInfo.LIMITED), _running(switch_at=None))
+    d = decide(Phase.RUNNING, Command.set_info_pattern(InfoPattern.LIMITED), _running(switch_at=None))
     assert not d.accepted and "no next step" in d.message
 
 
@@ -146,8 +179,8 @@ def test_set_offset_that_conflicts_with_dependants_is_refused():
 
 
 # ---------------------------------------------------------------- SET_SCENARIO
-def _with_resolver(resolve, formation=None, followers_here=()):
-    return CommandContext(formation or paper_formation(), InfoPattern.FULL, 2.0, True, followers_here, resolve)
+def _with_resolver(resolve, formation=None, followers_here=(), on_ground=True):
+    return CommandContext(formation or paper_formation(), InfoPattern.FULL, 2.0, on_ground, followers_here, resolve)
 
 
 def _resolve(name):
@@ -175,10 +208,15 @@ def test_set_scenario_refused_while_running():
     assert "RUNNING" in d.message and "HOLD" in d.message
 
 
-@pytest.mark.parametrize("phase", [Phase.LANDING])
-def test_set_scenario_refused_while_landing(phase):
-    d = decide(phase, Command.set_scenario("spiral"), _with_resolver(_resolve))
-    assert not d.accepted and "LANDING" in d.message
+def test_set_scenario_refused_while_landing_in_the_air():
+    d = decide(Phase.LANDING, Command.set_scenario("spiral"), _with_resolver(_resolve, on_ground=False))
+    assert not d.accepted and "LANDING" in d.message and "touchdown" in d.message
+
+
+def test_set_scenario_after_touchdown_is_accepted_and_start_flies_it():
+    d = decide(Phase.LANDING, Command.set_scenario("spiral"), _with_resolver(_resolve))
+    assert d.accepted and d.phase is Phase.IDLE and d.action.kind is ActionKind.SET_SCENARIO
+    assert "START flies it" in d.message
 
 
 def test_set_scenario_refused_for_other_agents():

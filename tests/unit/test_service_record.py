@@ -1,4 +1,4 @@
-"""What the live service records (gcs.service_record), on real files.
+"""What the live service records (gcs.service.record), on real files.
 
 The rows' formation errors need vehicles' telemetry at t_k and are covered by the
 integration tests (tests/integration/test_service.py: the live log matches the offline
@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from gcs.runlog import COLUMNS, RunLogWriter, make_row
-from gcs.service_record import LATENCY_COLUMNS, RunRecorder
-from gcs.service_timing import StepTiming
+from gcs.service.record import LATENCY_COLUMNS, RunRecorder
+from gcs.service.timing import StepTiming
 from vehicles.dynamics import DynamicsModel, initial_state, view
 
 
@@ -39,6 +39,21 @@ def test_files_headers_and_a_latency_line(tmp_path):
     assert (float(t), int(s)) == (0.6, 3)
     assert float(transport) == pytest.approx(5.0) and float(latency) == pytest.approx(20.0)
     assert float(offset) == pytest.approx(-15.0)
+
+
+def test_a_new_run_keeps_the_run_before_beside_it(tmp_path):
+    rec = RunRecorder(tmp_path, "", 1, DynamicsModel.PAPER, lambda s, e, t: None)
+    rec.open()
+    rec.latency(0.6, 1, 0.58, 0.585, 0.02)
+    rec.roll(1)  # START again: run 1's files move aside, fresh ones (headers only) take their place
+    assert rec.recording
+    rec.latency(0.3, 1, 0.28, 0.285, 0.02)
+    rec.close()
+    first, now = (tmp_path / "latency.1.csv").read_text().splitlines(), (tmp_path / "latency.csv").read_text()
+    assert len(first) == 2 and first[1].startswith("0.6,1,")
+    assert now.splitlines()[1].startswith("0.3,1,") and "0.6,1," not in now
+    assert (tmp_path / "run.1.csv").is_file() and (tmp_path / "run.csv").is_file()
+    RunRecorder(None, "", 1, DynamicsModel.PAPER, lambda s, e, t: None).roll(1)  # no log dir: nothing
 
 
 def test_without_a_log_dir_nothing_is_written(tmp_path):

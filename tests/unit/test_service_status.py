@@ -1,15 +1,16 @@
-"""The service's status as built from its phase and formation (gcs.service_status)."""
+"""The service's status as built from its phase and formation (gcs.service.status)."""
 
 from __future__ import annotations
 
 import pytest
 
-from gcs.control.follower_mpc import InfoPattern
 from gcs.control.formation import paper_formation, v_formation
-from gcs.links.codec import InfoPattern as WireInfo, decode
-from gcs.links.status_codec import ServicePhase, encode_service_status
-from gcs.service_commands import Phase
-from gcs.service_status import build_status, same_status
+from gcs.control.info import InfoPattern
+from gcs.control.info import InfoPattern as WireInfo
+from gcs.links.wire import decode
+from gcs.links.wire.status import ServicePhase, encode_service_status
+from gcs.service.commands import Phase
+from gcs.service.status import build_status, same_status
 
 
 @pytest.mark.parametrize("phase", list(Phase))

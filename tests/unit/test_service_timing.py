@@ -1,4 +1,4 @@
-"""The service's step timing (gcs.service_timing) and its state prediction (gcs.service_support).
+"""The service's step timing (gcs.service.timing) and its state prediction (gcs.service.predict).
 
 The live service samples at t_k - D and predicts to t_k; for a PAPER-model leader the
 prediction must be the vehicle's own integration (same plant, same 4 ms steps), so that
@@ -10,8 +10,8 @@ import math
 import numpy as np
 import pytest
 
-from gcs.service_support import predict_follower_view, predict_leader_view
-from gcs.service_timing import SAMPLE_GRID_S, TELEMETRY_PERIOD_S, StepTiming
+from gcs.service.predict import predict_follower_view, predict_leader_view
+from gcs.service.timing import SAMPLE_GRID_S, TELEMETRY_PERIOD_S, StepTiming
 from vehicles.dynamics import DynamicsModel
 from vehicles.params import PAPER_QUAD as P
 from vehicles.plant import Plant
@@ -61,7 +61,7 @@ def test_the_first_step_is_on_the_grid_with_its_sample_still_to_come(now):
     assert abs(t0 / 0.6 - round(t0 / 0.6)) < 1e-6
     assert t0 - lead - now <= 0.6 + 0.01
     assert StepTiming(0.2).grid_s == pytest.approx(0.2) and StepTiming(0.25).grid_s == pytest.approx(1.0)
-    assert SAMPLE_GRID_S == pytest.approx(0.04)
+    assert pytest.approx(0.04) == SAMPLE_GRID_S
 
 
 def test_the_leader_is_predicted_as_its_plant_integrates_it():

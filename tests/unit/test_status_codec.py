@@ -7,11 +7,16 @@ import struct
 
 import pytest
 
-from gcs.links.codec import HEADER, DecodeError, InfoPattern, Kind, RejectReason, decode, message_size
-from gcs.links.status_codec import (
-    STATUS_FIXED, ServicePhase, ServiceStatus, encode_service_status, make_status,
+from gcs.control.info import InfoPattern
+from gcs.links.wire import HEADER, DecodeError, Kind, RejectReason, decode, message_size
+from gcs.links.wire.status import (
+    STATUS_FIXED,
+    ServicePhase,
+    ServiceStatus,
+    encode_service_status,
+    make_status,
 )
-from gcs.service_commands import Phase
+from gcs.service.commands import Phase
 
 SLOTS = {3: (4.0, 0.0, 2.0), 2: (2.0, 0.0, 2.0), 4: (-2.0, 1.5, 2.0)}
 EDGES = [(3, 2), (2, 1), (4, 1), (3, 1)]  # 3 reads 2 and the leader: a follower-follower edge

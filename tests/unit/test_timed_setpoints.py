@@ -14,14 +14,23 @@ import numpy as np
 import pytest
 
 from vehicles import frames
-from vehicles.autopilot import (Arm, AttitudeSetpoint, Autopilot, AutopilotConfig, CommandResult, Failsafe,
-                                FlightMode, RotorSetpoint, SetMode)
+from vehicles.autopilot import (
+    Arm,
+    AttitudeSetpoint,
+    Autopilot,
+    AutopilotConfig,
+    CommandResult,
+    Failsafe,
+    FlightMode,
+    RotorSetpoint,
+    SetMode,
+)
 from vehicles.dynamics import DynamicsModel
 from vehicles.param_table import ParamTable
 from vehicles.params import PAPER_QUAD
 from vehicles.plant import Plant
+from vehicles.timebase import DT_S
 
-DT_S = 0.004
 HOVER = PAPER_QUAD.hover_omega_rad_s
 OLD_W, NEW_W, OTHER_W = 560.0, 575.0, 590.0  # rotor speeds, rad/s; all within the limits
 TIMED = AutopilotConfig(timed_setpoints=1)
@@ -235,7 +244,7 @@ def test_com_of_timed_is_runtime_writable_0_or_1_only():
     table.set("COM_OF_TIMED", 1.0, running=True)  # REAL32 on the wire: 1.0 is 1
     assert table.config.timed_setpoints == 1
     before = table.config
-    for bad, why in ((3, "0, 1 or 2"), (0.5, "integer"), (-1, "COM_OF_TIMED"), (math.nan, "finite")):
+    for bad, why in ((3, r"in \[0, 2\]"), (0.5, "integer"), (-1, "COM_OF_TIMED"), (math.nan, "finite")):
         with pytest.raises(ValueError, match=why):
             table.set("COM_OF_TIMED", bad, running=True)
         assert table.config is before and table.value("COM_OF_TIMED") == 1.0

@@ -9,8 +9,9 @@ import pytest
 
 from vehicles import frames
 from vehicles import mavlink_io as mio
-from vehicles.autopilot import AutopilotConfig
-from vehicles.commands import Arm, AttitudeSetpoint, FlightMode, RotorSetpoint, SetMode
+from vehicles import mavlink_out as mout
+from vehicles.autopilot_config import AutopilotConfig
+from vehicles.commands import Arm, AttitudeSetpoint, Failsafe, FlightMode, LandedState, RotorSetpoint, SetMode
 from vehicles.mavlink_io import mav
 from vehicles.param_table import MAX_NAME_LEN, RUNTIME_WRITABLE, ParamTable
 from vehicles.params import PAPER_QUAD
@@ -23,7 +24,7 @@ def packed(msg, sysid: int = 255) -> bytes:
 
 
 def decode(msg) -> list:
-    return mio.MavlinkDecoder(SYSID, PAPER_QUAD).decode(packed(msg))
+    return mio.MavlinkDecoder(SYSID, PAPER_QUAD).decode(packed(msg)).items
 
 
 @pytest.mark.parametrize("mode, main, sub", [(FlightMode.HOLD, 4, 3), (FlightMode.TAKEOFF, 4, 2),
@@ -81,21 +82,21 @@ def test_addressing_and_commands():
 def test_malformed_and_unknown():
     d = mio.MavlinkDecoder(SYSID, PAPER_QUAD)
     good = packed(mav.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3))
-    assert d.decode(good) == [mio.GcsHeartbeat(255)]
-    assert isinstance(d.decode(b"\x01\x02 junk")[0], mio.Malformed)
+    assert d.decode(good).items == [mio.GcsHeartbeat(255)]
+    assert isinstance(d.decode(b"\x01\x02 junk").items[0], mio.Malformed)
     corrupt = bytearray(good)
     corrupt[-1] ^= 0x55
-    assert isinstance(d.decode(bytes(corrupt))[0], mio.Malformed)
-    assert isinstance(d.decode(good[:-3])[-1], mio.Malformed)  # truncated
-    assert d.decode(good) == [mio.GcsHeartbeat(255)]  # a bad datagram leaves no state behind
+    assert isinstance(d.decode(bytes(corrupt)).items[0], mio.Malformed)
+    assert isinstance(d.decode(good[:-3]).items[-1], mio.Malformed)  # truncated
+    assert d.decode(good).items == [mio.GcsHeartbeat(255)]  # a bad datagram leaves no state behind
     raw = bytes([0xFD, 1, 0, 0, 0, 255, 190, 0x10, 0x27, 0x00, 7, 0, 0])  # msg id 10000
-    assert d.decode(raw) == [mio.UnknownMessage(10000)]
+    assert d.decode(raw).items == [mio.UnknownMessage(10000)]
 
 
 def test_param_table_names_values_and_rules():
     t = ParamTable(PAPER_QUAD, AutopilotConfig())
     assert len(set(t.names)) == len(t) and all(len(n) <= MAX_NAME_LEN for n in t.names)
-    assert RUNTIME_WRITABLE <= set(t.names)
+    assert set(t.names) >= RUNTIME_WRITABLE
     assert t.value("PHY_MASS_KG") == 1.4 and t.value("MIS_TAKEOFF_ALT") == 2.0
     t.set("MIS_TAKEOFF_ALT", 4.0, running=True)
     assert t.config.takeoff_altitude_m == 4.0
@@ -116,9 +117,9 @@ def test_telemetry_encoding_in_ned():
     from vehicles.dynamics import DynamicsModel, initial_state, view
 
     x = initial_state(DynamicsModel.PAPER, (1.0, 2.0, 3.0), 0.0)
-    snap = mio.Snapshot(1.5, 1e9, view(DynamicsModel.PAPER, x), np.zeros(4), True, FlightMode.OFFBOARD,
-                        LandedState.IN_AIR, Failsafe.NONE, np.zeros(3), 42, (1, 2, 3, 4))
-    enc = mio.TelemetryEncoder(SYSID)
+    snap = mout.Snapshot(1.5, 1e9, view(DynamicsModel.PAPER, x), np.zeros(4), True, FlightMode.OFFBOARD,
+                        LandedState.IN_AIR, Failsafe.NONE, np.zeros(3), 42, (1, 2, 3, 4, 5, 6, 7, 8, 9, 10))
+    enc = mout.TelemetryEncoder(SYSID)
     rx = mav.MAVLink(None)
     lpn = rx.decode(bytearray(enc.encode(mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, snap)))
     assert (lpn.time_boot_ms, lpn.x, lpn.y, lpn.z) == (1500, 2.0, 1.0, -3.0)
@@ -126,6 +127,7 @@ def test_telemetry_encoding_in_ned():
     assert hb.custom_mode == 6 << 16 and hb.base_mode == 129 and hb.system_status == mav.MAV_STATE_ACTIVE
     ss = rx.decode(bytearray(enc.encode(mav.MAVLINK_MSG_ID_SYS_STATUS, snap)))
     assert (ss.errors_comm, ss.errors_count1, ss.errors_count2, ss.errors_count3, ss.load) == (1, 2, 3, 4, 42)
+    assert ss.errors_count4 == 5 + 6 + 7  # unsigned + bad signature + replayed
 
 
 def test_p4_solve_time_encoding():
@@ -134,11 +136,61 @@ def test_p4_solve_time_encoding():
 
     assert len(mio.P4_SOLVE_NAME) <= 10  # NAMED_VALUE_FLOAT.name is char[10]
     v = view(DynamicsModel.PAPER, initial_state(DynamicsModel.PAPER, (0.0, 0.0, 1.0), 0.0))
-    enc, rx = mio.TelemetryEncoder(SYSID), mav.MAVLink(None)
+    enc, rx = mout.TelemetryEncoder(SYSID), mav.MAVLink(None)
     assert enc.can_encode(mav.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT)
     for p4_ms in (2.5, math.nan):
-        snap = mio.Snapshot(1.5, 1e9, v, np.zeros(4), True, FlightMode.HOLD, LandedState.IN_AIR, Failsafe.NONE,
-                            np.zeros(3), 0, (0, 0, 0, 0), p4_ms)
+        snap = mout.Snapshot(1.5, 1e9, v, np.zeros(4), True, FlightMode.HOLD, LandedState.IN_AIR, Failsafe.NONE,
+                            np.zeros(3), 0, (0,) * len(mout.COUNTERS), p4_ms)
         m = rx.decode(bytearray(enc.encode(mav.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT, snap)))
         assert (m.time_boot_ms, m.name) == (1500, mio.P4_SOLVE_NAME)
         assert m.value == p4_ms or (math.isnan(p4_ms) and math.isnan(m.value))
+
+
+def test_fast_frames_are_the_bytes_pymavlink_packs():
+    """TelemetryEncoder.frame (the hot streams' packer): header, payload (trailing zeros
+    trimmed), CRC with CRC_EXTRA, sequence numbers shared with the pymavlink path."""
+    import numpy as np
+
+    enc = mout.TelemetryEncoder(7)
+    ref = mav.MAVLink(None, srcSystem=7, srcComponent=1)
+    rng = np.random.default_rng(3)
+    for k in range(60):
+        cls = mout.FAST[k % 3]
+        n = 12 if cls is mav.MAVLink_attitude_quaternion_message else 7
+        vals = [int(rng.integers(0, 2**32))] + [float(v) for v in rng.normal(size=n - 1)]
+        if k % 5 == 0:
+            vals[1:] = [0.0] * (n - 1)  # all-zero payload tail: trimmed
+        ref.seq = enc._mav.seq
+        if cls is mav.MAVLink_attitude_quaternion_message:
+            want = cls(*vals[:8], vals[8:]).pack(ref)
+        else:
+            want = cls(*vals).pack(ref)
+        got = enc.frame(cls, *vals)
+        assert got == bytes(want)
+        m = mav.MAVLink(None).parse_char(got)
+        assert m.get_msgId() == cls.id and m.get_srcSystem() == 7
+
+
+def test_every_message_the_encoder_builds_is_what_pymavlink_packs():
+    import numpy as np
+
+    from vehicles.dynamics import DynamicsModel, initial_state, view
+
+    enc = mout.TelemetryEncoder(9)
+    snap = mout.Snapshot(12.345, 1.7e9, view(DynamicsModel.PAPER, initial_state(DynamicsModel.PAPER, (1, 2, 3), 0.4)),
+                         np.array([500.0, 510.0, 520.0, 530.0]), True, FlightMode.OFFBOARD, LandedState.IN_AIR,
+                         Failsafe.NONE, np.zeros(3), 123, (1, 2, 3, 70000, 0, 0, 0, 2**33, 9, 3), 0.25)
+    ref = mav.MAVLink(None, srcSystem=9, srcComponent=1)
+    for mid in sorted(enc._streamers):
+        msgs = enc._streamers[mid](snap)
+        ref.seq = enc._mav.seq
+        want = b""
+        for msg in msgs if isinstance(msgs, list) else [msgs]:
+            want += bytes(msg.pack(ref))
+            ref.seq = (ref.seq + 1) % 256
+        assert enc.encode(mid, snap) == want, mid
+    for build, msg in ((lambda: enc.statustext(4, "a text"), mav.MAVLink_statustext_message(4, b"a text")),
+                       (lambda: enc.param_value("PHY_MASS_KG", 1.4, 40, 3),
+                        mav.MAVLink_param_value_message(b"PHY_MASS_KG", 1.4, mav.MAV_PARAM_TYPE_REAL32, 40, 3))):
+        ref.seq = enc._mav.seq
+        assert build() == bytes(msg.pack(ref))

@@ -1,0 +1,138 @@
+"""P2/P3's per-step QP data as one compiled function: the cost's linear term, the bounds and
+the separation range test, from the measured state and the other vehicles' assumed paths.
+
+:class:`FollowerMpc <gcs.control.follower_mpc.FollowerMpc>` builds its condensed QP once;
+what changes every step is affine in the step's numbers, and is computed here in one call
+of a casadi function compiled to C (:mod:`vehicles.compiled`) on fixed numpy buffers:
+
+- inputs: ``x0`` (the follower's state), ``paths`` (``slots`` rows, each a vehicle's
+  assumed positions at h = 0..N, stage-major), ``weights`` (per slot: 1/n for each of the
+  n cost neighbours, 0 for a vehicle that is only avoided), ``last`` (the last solved plan,
+  zeros before the first) and ``par`` = [mean offset d (3), n, z_min, slots in use];
+- outputs: ``q`` (the linear term, with the slack's price), ``lower``/``upper`` (the rows:
+  z(h) | v(h) | separation, the last filled by the caller when a vehicle is in range),
+  ``p_lin`` (the follower's positions under its previous plan shifted, h = 0..N, from the
+  measured state), ``p_free`` (its positions with U = 0, h = 1..N), ``d2`` (per slot, the
+  smallest squared distance between p_lin and that path over h = 1..N) and ``scalars`` =
+  [a sum of x0, q and the bounds (finite iff they all are), the smallest d2 of the slots in use].
+
+The formulas are those of ``docs/follower-control.md`` (the relaxed z and X_tr bounds) and
+:mod:`gcs.control.separation` (the linearisation path), written once in casadi.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as cs
+import numpy as np
+
+from vehicles.compiled import BufferCall, compiled_cached
+
+__all__ = ["StepMatrices", "StepData", "PAR_SIZE"]
+
+PAR_SIZE = 6  # [d_x, d_y, d_z, n_neighbours, z_min, slots in use]
+
+
+@dataclass(frozen=True)
+class StepMatrices:
+    """The constant maps of one follower's QP (``n`` = horizon, ``nx`` = state size).
+
+    ``sx``/``su``: positions h = 1..N from x0 / U (3N x nx, 3N x 3N); ``sv`` velocities;
+    ``sz`` heights (N x nx); ``g0 = 2 Su' W`` (the cost's gradient per neighbour);
+    ``v_max``, ``dv_min_m``, ``dv_max_m`` (N x 3) and ``dv_max_z`` (N), ``z_of_dv`` (N x N)
+    the relaxations of docs/follower-control.md; ``slack_l1`` the separation slack's price
+    (None: no separation rows); ``n_sep`` separation rows; ``big`` infinity."""
+
+    sx: np.ndarray
+    su: np.ndarray
+    sv: np.ndarray
+    sz: np.ndarray
+    g0: np.ndarray
+    v_max: np.ndarray
+    dv_min_m: np.ndarray
+    dv_max_m: np.ndarray
+    dv_max_z: np.ndarray
+    z_of_dv: np.ndarray
+    z_margin_m: float
+    slack_l1: float | None
+    n_sep: int
+    big: float
+
+    @property
+    def horizon(self) -> int:
+        return self.sz.shape[0]
+
+
+def _function(m: StepMatrices, slots: int, name: str) -> cs.Function:
+    n, nx = m.horizon, m.sx.shape[1]
+    n3 = 3 * n
+    x0 = cs.SX.sym("x0", nx)
+    paths = cs.SX.sym("paths", n3 + 3, slots)  # column j: slot j (a C-ordered (slots, 3N+3) array)
+    weights = cs.SX.sym("weights", slots)
+    last = cs.SX.sym("last", n3)
+    par = cs.SX.sym("par", PAR_SIZE)
+    p_free = cs.mtimes(cs.DM(m.sx), x0)
+    v_free = cs.mtimes(cs.DM(m.sv), x0)
+    z_free = cs.mtimes(cs.DM(m.sz), x0)
+    # The cost's linear term: g (p_free - mean_j p_j(1..N) - d), g = n g0.
+    err = p_free - cs.mtimes(paths[3:, :], weights) - cs.repmat(par[0:3], n, 1)
+    q = par[3] * cs.mtimes(cs.DM(m.g0), err)
+    if m.slack_l1 is not None:
+        q = cs.vertcat(q, m.slack_l1)
+    # X_tr, widened to full braking when the free motion already breaks it; z >= z_min relaxed
+    # to the highest reachable z (climbing at full u_z up to the relaxed speed cap).
+    v_hi = cs.fmax(cs.DM(m.v_max.ravel()) - v_free, cs.DM(m.dv_min_m.ravel()))
+    v_lo = cs.fmin(cs.DM(-m.v_max.ravel()) - v_free, cs.DM(m.dv_max_m.ravel()))
+    dz_top = cs.fmin(cs.DM(m.dv_max_z), v_hi[2::3])
+    z_lo = cs.fmin(par[4] - z_free, cs.mtimes(cs.DM(m.z_of_dv), dz_top) - m.z_margin_m)
+    lower = cs.vertcat(z_lo, v_lo, cs.DM.ones(m.n_sep) * -m.big)
+    upper = cs.vertcat(cs.DM.ones(n) * m.big, v_hi, cs.DM.ones(m.n_sep) * m.big)
+    # The linearisation path: now, then the last plan one sample on (its last stage held).
+    shifted = cs.vertcat(last[3:], last[n3 - 3:])
+    p_lin = cs.vertcat(x0[0:3], p_free + cs.mtimes(cs.DM(m.su), shifted))
+    d2 = []
+    nearest = cs.SX(m.big)
+    for j in range(slots):
+        gap = paths[3:, j] - p_lin[3:]
+        sq = [gap[3 * h] * gap[3 * h] + gap[3 * h + 1] * gap[3 * h + 1] + gap[3 * h + 2] * gap[3 * h + 2]
+              for h in range(n)]
+        best = sq[0]
+        for s in sq[1:]:
+            best = cs.fmin(best, s)
+        d2.append(best)
+        nearest = cs.if_else(par[5] > j, cs.fmin(nearest, best), nearest)
+    # Finite iff the state is and the data derived from it did not overflow (the bounds' +-big cancel).
+    scalars = cs.vertcat(cs.sum1(x0) + cs.sum1(q) + cs.sum1(lower) + cs.sum1(upper), nearest)
+    return cs.Function(name, [x0, paths, weights, last, par],
+                       [q, lower, upper, p_lin, p_free, cs.vertcat(*d2), scalars],
+                       ["x0", "paths", "weights", "last", "par"],
+                       ["q", "lower", "upper", "p_lin", "p_free", "d2", "scalars"])
+
+
+class StepData:
+    """The compiled step data of one follower, on fixed buffers (see the module doc).
+
+    ``spec`` names what ``matrices`` were built from (the compiled function is cached under it).
+    """
+
+    def __init__(self, matrices: StepMatrices, slots: int, spec: object, cache_dir: str | None = None) -> None:
+        n = matrices.horizon
+        name = f"follower_step_n{n}_x{matrices.sx.shape[1]}_s{slots}"
+        fn, self.compiled = compiled_cached(name, (spec, slots), lambda: _function(matrices, slots, name),
+                                            packages=("vehicles", "gcs.control"), cache_dir=cache_dir)
+        self._call = BufferCall(fn)
+        self.trigger = self._call.trigger  # evaluate on what the inputs hold
+        self.slots = slots
+        x0, paths, weights, last, par = self._call.args
+        self.x0, self.paths, self.weights, self.last, self.par = x0, paths.reshape(slots, 3 * n + 3), weights, last, par
+        q, lower, upper, p_lin, p_free, d2, scalars = self._call.res
+        self.q, self.lower, self.upper, self.d2, self.scalars = q, lower, upper, d2, scalars
+        self.p_lin, self.p_free = p_lin.reshape(n + 1, 3), p_free.reshape(n, 3)
+
+    def bind_bounds(self, lower: np.ndarray, upper: np.ndarray) -> None:
+        """Write ``lower``/``upper`` into these arrays from now on (a QP back-end's own row bounds)."""
+        self._call.bind_res(1, lower)
+        self._call.bind_res(2, upper)
+        self.lower, self.upper = lower, upper
+

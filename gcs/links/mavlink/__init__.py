@@ -1,0 +1,1 @@
+"""MAVLink to each vehicle: the link, its telemetry decoding, its named errors, telemetry logs."""

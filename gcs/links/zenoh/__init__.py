@@ -1,0 +1,1 @@
+"""Zenoh between agents and viewers: sessions, key expressions, the bus."""

@@ -1,0 +1,103 @@
+"""Separation constraints in P2/P3: the rows, the plans they give, and the shared split."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from gcs.control.follower_mpc import (
+    FollowerFormulation,
+    FollowerMpc,
+    FollowerMpcConfig,
+    NeighbourData,
+    SeparationConfig,
+)
+from gcs.control.separation import default_d_safe_m, separation_rows
+from vehicles.params import PAPER_QUAD
+
+D_SAFE = default_d_safe_m(PAPER_QUAD.arm_m)
+N = 10
+LEADER = [0.0, -20.0, 2.0]  # far away: the follower's targets are its offsets from here
+
+
+def _cfg(**sep) -> FollowerMpcConfig:
+    return FollowerMpcConfig(formulation=FollowerFormulation.PAPER, separation=SeparationConfig(**sep))
+
+
+def _still(sysid, p, t_s=0.0) -> NeighbourData:
+    return NeighbourData(sysid, np.r_[p, 0.0, 0.0, 0.0], np.zeros((N, 3)), t_s)
+
+
+def test_default_d_safe_is_four_arm_lengths():
+    assert pytest.approx(4 * 0.225) == D_SAFE
+    assert FollowerMpc(PAPER_QUAD, {1: [0, 0, 1]}).d_safe_m == pytest.approx(D_SAFE)
+    for bad in (dict(d_safe_m=0.0), dict(range_m=-1.0), dict(max_vehicles=0), dict(keep_right_rad=2.0)):
+        with pytest.raises(ValueError):
+            SeparationConfig(**bad)
+
+
+def test_rows_only_for_vehicles_in_range_and_each_row_is_a_safe_half_space():
+    su3 = np.tile(np.eye(3, 3 * N), (N, 1, 1))  # any sensitivity: we check the geometry
+    p_lin = np.column_stack([np.linspace(0, 5, N + 1), np.zeros(N + 1), np.full(N + 1, 2.0)])
+    far = p_lin + [0.0, 10.0, 0.0]
+    near = p_lin[::-1] + [0.0, 0.3, 0.0]  # head-on, 0.3 m off the line
+    rows, lower, used = separation_rows(p_lin, [far, near], np.array([1.0, 1.0]), su3, p_lin[1:], D_SAFE,
+                                        SeparationConfig())
+    assert used == [1] and rows.shape == (2 * N, 3 * N) and lower.shape == (2 * N,)
+    # every row's normal is a unit vector: n . (p_i - p_j) >= d implies |p_i - p_j| >= d
+    normals = rows[:, :3]  # with this su3 the row is the normal itself
+    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0)
+    rows0, _, used0 = separation_rows(p_lin, [far], np.array([1.0]), su3, p_lin[1:], D_SAFE, SeparationConfig())
+    assert used0 == [] and rows0.shape == (0, 3 * N)
+
+
+def test_a_still_vehicle_on_the_way_is_passed_at_d_safe():
+    """The follower's target lies beyond a hovering stranger: its plan keeps d_safe all along."""
+    mpc = FollowerMpc(PAPER_QUAD, {1: [4.0, 20.0, 0.0]}, _cfg())
+    lead = {1: _still(1, LEADER)}
+    stranger = {7: _still(7, [2.0, 0.05, 2.0])}
+    x = np.array([0.0, 0.0, 2.0, 0.0, 0.0, 0.0])
+    for _ in range(12):  # re-linearised each step, as in flight
+        res = mpc.solve(x, lead, others=stranger)
+        assert res.status.usable
+        gap = np.linalg.norm(res.x_pred[1:, :3] - [2.0, 0.05, 2.0], axis=1)
+        x = res.x_pred[1].copy()
+    assert gap.min() >= D_SAFE - 1e-3 and res.separation_slack_m < 1e-6
+    free = FollowerMpc(PAPER_QUAD, {1: [4.0, 20.0, 0.0]}, _cfg(enabled=False))
+    res = free.solve(np.array([0.0, 0.0, 2.0, 0.0, 0.0, 0.0]), lead, others=stranger)
+    assert np.linalg.norm(res.x_pred[1:, :3] - [2.0, 0.05, 2.0], axis=1).min() < D_SAFE  # it would not
+
+
+def test_head_on_the_follower_keeps_right():
+    """Facing a vehicle head-on (east-bound, the other west-bound), it swerves south: its right."""
+    mpc = FollowerMpc(PAPER_QUAD, {1: [6.0, 20.0, 0.0]}, _cfg())
+    lead = {1: _still(1, LEADER)}
+    other = {3: NeighbourData(3, np.r_[3.0, 0.0, 2.0, -1.0, 0.0, 0.0], np.zeros((N, 3)), 0.0)}
+    res = mpc.solve(np.array([1.0, 0.0, 2.0, 1.0, 0.0, 0.0]), lead, others=other)
+    assert res.separation_vehicles == (3,)
+    assert res.x_pred[4, 1] < -0.05  # y < 0: south of the line
+
+
+def test_shared_responsibility_asks_half_of_a_cooperative_vehicle():
+    """With a cooperative vehicle the follower keeps d_safe / 2 from the midpoint of the two plans."""
+    lead = {1: _still(1, LEADER)}
+    other = {3: NeighbourData(3, np.r_[3.0, 0.0, 2.0, -1.0, 0.0, 0.0], np.zeros((N, 3)), 0.0)}
+    x0 = np.array([1.0, 0.0, 2.0, 1.0, 0.0, 0.0])
+    mins = {}
+    for share, coop in (("full", ()), ("half", {3})):
+        mpc = FollowerMpc(PAPER_QUAD, {1: [6.0, 20.0, 0.0]}, _cfg(keep_right_rad=math.radians(10.0)))
+        for _ in range(3):
+            res = mpc.solve(x0, lead, others=other, cooperative=coop)
+        other_path = np.array([[3.0 - 0.3 * h - 0.3, 0.0, 2.0] for h in range(N + 1)])
+        mins[share] = np.linalg.norm(res.x_pred[:, :3] - other_path, axis=1).min()
+    assert mins["half"] < mins["full"]  # half the swerve: the other swerves too
+
+
+def test_stale_data_of_a_stranger_is_not_used():
+    mpc = FollowerMpc(PAPER_QUAD, {1: [4.0, 20.0, 0.0]}, _cfg())
+    lead = {1: _still(1, LEADER, t_s=9.7)}
+    res = mpc.solve(np.array([0.0, 0.0, 2.0, 0.0, 0.0, 0.0]), lead, now_s=10.0,
+                    others={7: _still(7, [2.0, 0.0, 2.0], t_s=5.0)})
+    assert res.separation_vehicles == ()
