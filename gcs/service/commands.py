@@ -274,7 +274,10 @@ def _set_offset(phase: Phase, cmd: Command, ctx: CommandContext) -> Decision:
         return _refuse(phase, f"SET_OFFSET: follower {i} is not flown by this service")
     if ctx.arena is not None and (why := ctx.arena.offset_problem(d)) is not None:
         return _refuse(phase, f"SET_OFFSET refused: {why}")
-    if not math.isfinite(ctx.leader_z_m) or ctx.leader_z_m + d[2] < 0.0:
+    if not math.isfinite(ctx.leader_z_m):
+        return _refuse(phase, "SET_OFFSET refused: the leader's height is not known yet (no telemetry from it); "
+                              "retry once the leader reports its position")
+    if ctx.leader_z_m + d[2] < 0.0:
         return _refuse(phase, f"SET_OFFSET refused: slot height {ctx.leader_z_m + d[2]:.2f} m "
                               f"(leader at {ctx.leader_z_m:.2f} m + d_z {d[2]:g} m) is below the ground")
     slots: Mapping[int, np.ndarray] = f.slots()

@@ -293,6 +293,8 @@ def test_viewer_commands_over_zenoh_drive_the_service(tmp_path):
                     return None if t is None else t.mode
 
                 assert not bus.send_command(Command.hold(), 5).accepted  # not running yet
+                # the below-ground check needs the leader's height: wait for its telemetry
+                assert poll_until(lambda: bus.latest_telemetry().get(1) is not None, 30), svc.text()
                 r = bus.send_command(Command.set_speedup(60.0), 5)
                 assert not r.accepted and "(0, 50]" in r.message
                 r = bus.send_command(Command.set_offset(2, (2.0, 0.0, -5.0)), 5)

@@ -156,6 +156,11 @@ def test_set_offset_below_ground_is_refused():
     assert not d.accepted and "below the ground" in d.message
 
 
+def test_set_offset_before_the_leader_reports_is_refused_as_unknown_height():
+    d = decide(Phase.IDLE, Command.set_offset(2, (2.0, 0.0, 1.0)), ctx(leader_z=float("nan")))
+    assert not d.accepted and "not known yet" in d.message and "below the ground" not in d.message
+
+
 def test_set_offset_too_close_to_another_slot_is_refused():
     slot3 = paper_formation().slot(3)
     d = decide(Phase.RUNNING, Command.set_offset(2, tuple(slot3 + [0.3, 0, 0])), ctx())
