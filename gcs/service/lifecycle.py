@@ -29,8 +29,8 @@ from typing import TYPE_CHECKING
 from gcs.control.steps import run_steps
 from gcs.links.mavlink.link import LinkError, LinkLost, LinkTimeout, MavlinkLink
 from gcs.links.mavlink.telemetry import FlightMode, VehicleTelemetry
-from gcs.links.wire import Failsafe, Role
-from gcs.service import actions
+from gcs.links.wire import Role
+from gcs.service import actions, viewers
 from gcs.service.commands import Phase
 from gcs.service.failsafe import LINK_ERRORS
 from gcs.service.fanout import SHUTDOWN_REQUEST_S, Stopped, each_link
@@ -42,7 +42,7 @@ if TYPE_CHECKING:
     from gcs.service.service import FormationService
 
 __all__ = ["Verdict", "classify", "check_vehicles", "vehicle_lost", "withdraw", "watch_remote_agents",
-           "retarget", "hold_followers", "viewer_failsafe", "sample", "shutdown"]
+           "retarget", "hold_followers", "sample", "shutdown"]
 
 log = logging.getLogger(__name__)
 
@@ -226,13 +226,6 @@ def hold_followers(svc: FormationService, why: str) -> None:
     svc.set_phase(Phase.FINISHED)
 
 
-def viewer_failsafe(kind: EventKind) -> Failsafe:
-    """What the viewers' status table shows for a withdrawn vehicle."""
-    if kind in (EventKind.VEHICLE_LOST, EventKind.FAILSAFE_LAND):
-        return Failsafe.LINK_LOST
-    return Failsafe.OTHER
-
-
 def sample(svc: FormationService, after_s: float, t_k: float) -> dict[int, VehicleTelemetry]:
     """Every flown vehicle's sample stamped after ``after_s``. With lockstep each is waited for
     as long as its (possibly starved) host takes, until its link is lost (the swarm waits for
@@ -322,6 +315,7 @@ def shutdown(svc: FormationService, write_metrics: Callable[[], None]) -> None:
             log.error("last log row not written: %s", e)
         if svc.links:
             svc.set_timed(False)
+        viewers.publish_last(svc)
     finally:  # metrics.json is written whatever happened before
         recorded = svc.record.recording
         svc.record.close()

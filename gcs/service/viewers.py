@@ -8,20 +8,28 @@ import time
 from typing import TYPE_CHECKING
 
 from gcs.links.wire import Failsafe, Role
-from gcs.service.lifecycle import viewer_failsafe
+from gcs.service.outcome import EventKind
 from gcs.service.status import ViewerNote, build_status, same_status, viewer_decimation, viewer_telemetry
 
 if TYPE_CHECKING:
     from gcs.service.service import FormationService
 
-__all__ = ["publish_telemetry", "publish_status"]
+__all__ = ["viewer_failsafe", "publish_telemetry", "publish_status", "publish_last"]
 
 log = logging.getLogger(__name__)
 
 
-def publish_telemetry(svc: FormationService, tick: int) -> None:
-    """The 10 Hz tick ``tick``: the vehicles due (all of them up to 40, then a share each tick)."""
-    every = viewer_decimation(len(svc.all_links))
+def viewer_failsafe(kind: EventKind) -> Failsafe:
+    """What the viewers' status table shows for a withdrawn vehicle."""
+    if kind in (EventKind.VEHICLE_LOST, EventKind.FAILSAFE_LAND):
+        return Failsafe.LINK_LOST
+    return Failsafe.OTHER
+
+
+def publish_telemetry(svc: FormationService, tick: int, all_due: bool = False) -> None:
+    """The 10 Hz tick ``tick``: the vehicles due (all of them up to 40, then a share each tick);
+    ``all_due``: every vehicle now (the last word before the service exits)."""
+    every = 1 if all_due else viewer_decimation(len(svc.all_links))
     for s, link in list(svc.all_links.items()):
         port = svc._ports.get(s)
         if port is None or (tick + s) % every or not port.telemetry_wanted():
@@ -58,3 +66,10 @@ def publish_status(svc: FormationService, force: bool = False) -> None:
             log.debug("service status not sent: %s", e)
             return
         svc._status_sent, svc._status_wall_s = status, now
+
+
+def publish_last(svc: FormationService) -> None:
+    """Before the bus closes: the status and every vehicle's telemetry as they are now, so a
+    viewer's last picture is the end (landed and disarmed), not the tick before it."""
+    publish_telemetry(svc, 0, all_due=True)
+    publish_status(svc, force=True)  # after: a viewer redraws its phase line on a status

@@ -124,9 +124,6 @@ def _slot_error_m(bus, follower: int, d_enu_m) -> float:
     return math.dist(f.p_enu_m, [p + v * dt + d for p, v, d in zip(lead.p_enu_m, lead.v_enu_m_s, d_enu_m)])
 
 
-@pytest.mark.xfail(reason="known defect since the fault/signing/scale merges: after Pause, Resume, Apply offset "
-                   "and Land all, the followers stay in LAND, armed, for over 60 s (the leader lands); open",
-                   strict=False)
 def test_panel_controls_act_on_the_demo_service(demo, demo_viewer_url, browser):  # noqa: F811
     from gcs.links.wire import WireMode
     from gcs.links.wire.status import ServicePhase
@@ -181,21 +178,13 @@ def test_panel_controls_act_on_the_demo_service(demo, demo_viewer_url, browser):
                           and len(bus.latest_telemetry()) == N_VEHICLES, DEADLINE_S, 0.05), \
             {s: t.mode.name for s, t in bus.latest_telemetry().items()}
 
-        # 4. on the ground, disarmed by their autopilots: the page shows no stale values
+        # 4. on the ground, disarmed by their autopilots: the service's last word says so
         assert poll_until(lambda: all(t.mode is WireMode.ON_GROUND and not t.armed
                                       for t in bus.latest_telemetry().values()), 60.0, 0.1), \
             {s: (t.mode.name, t.armed) for s, t in bus.latest_telemetry().items()}
-        page.get_by_text(re.compile(r"Service phase: (landed|idle)")).wait_for()
-        rows = page.locator("table.mavswarm-status tbody tr")
-        heads = [h.strip() for h in page.locator("table.mavswarm-status th").all_inner_texts()]
-        cols = [heads.index(c) for c in ("solve", "error", "failsafe")]
-
-        def cleared() -> bool:
-            cells = [[c.strip() for c in r.locator("td").all_inner_texts()] for r in rows.all()]
-            return len(cells) == N_VEHICLES and all(
-                [row[i] for i in cols] == ["-", "-", "-"] and row[heads.index("mode")] == "ON_GROUND"
-                for row in cells)
-
-        assert poll_until(cleared, DEADLINE_S, 0.2), rows.all_inner_texts()
+        # 5. a headless demo ends once every vehicle has landed: the page then shows no
+        # stale vehicle (their telemetry came through the service) and says so
+        page.get_by_text(re.compile(r"Service: not seen \| vehicles: 0 ")).wait_for()
+        page.get_by_text("no telemetry yet").wait_for()
     finally:
         bus.close()
