@@ -549,8 +549,11 @@ class Autopilot:
     def _check_failsafes(self, t_s: float) -> None:
         if self._mode is FlightMode.OFFBOARD and not self._setpoint_recent(t_s):
             self._set_hold_here()
-            self._enter(FlightMode.HOLD, f"Failsafe: offboard setpoints lost for more than "
-                                         f"{self._config.offboard_timeout_s:g} s: HOLD",
+            age = self._heard(t_s) - self._setpoint_t if self._setpoint_t is not None else math.inf
+            log.warning("t = %.3f s: no offboard setpoint for %.3f s (COM_OF_LOSS_T %g s)", t_s, age,
+                        self._config.offboard_timeout_s)
+            # STATUSTEXT carries 50 characters
+            self._enter(FlightMode.HOLD, f"Failsafe: offboard setpoints lost {age:.2f} s: HOLD",
                         severity=Severity.CRITICAL, failsafe=Failsafe.OFFBOARD_LOST)
         flying = self._landed is not LandedState.ON_GROUND
         if (self._gcs_t is not None and not self._gcs_lost_latched and flying
@@ -638,7 +641,8 @@ class Autopilot:
             self._event(Severity.INFO, "COM_OF_TIMED reset to 0: offboard control stopped")
 
     def _event(self, severity: Severity, text: str) -> None:
-        log.info("%s: %s", severity.name, text)
+        # as a PX4 console shows them: warnings and worse at WARNING, the rest at INFO
+        log.log(logging.WARNING if severity <= Severity.WARNING else logging.INFO, "%s: %s", severity.name, text)
         self._events.append((int(severity), text))
 
     def _deny(self, t_s: float, reason: str, result: CommandResult = CommandResult.DENIED,
