@@ -93,6 +93,14 @@ class LossWindow:
     def covers(self, t_s: float, *ids: int) -> bool:
         return self.t0_s <= t_s < self.t1_s and (not self.agents or any(i in self.agents for i in ids))
 
+    def describe(self) -> str:
+        links = "every" if self.mavlink and self.neighbour else "MAVLink" if self.mavlink else "neighbour"
+        who = f" touching agents {sorted(self.agents)}" if self.agents else ""
+        i = self.impairment
+        delay = f", {i.delay_s * 1e3:g} +- {i.jitter_s * 1e3:g} ms" if i.delay_s else ""
+        return (f"loss {i.loss * 100:g} %{delay} on {links} link{who} "
+                f"from t = {self.t0_s:g} s to {self.t1_s:g} s")
+
 
 @dataclass(frozen=True)
 class Partition:
@@ -113,6 +121,10 @@ class Partition:
             seen |= g
         if len(self.groups) < 2:
             raise ValueError("a partition needs at least two groups of agents")
+
+    def describe(self) -> str:
+        groups = " | ".join(str(sorted(g)) for g in self.groups)
+        return f"partition {groups} of the neighbour links from t = {self.t0_s:g} s to {self.t1_s:g} s"
 
     def separates(self, t_s: float, a: int, b: int) -> bool:
         if not self.t0_s <= t_s < self.t1_s:

@@ -13,6 +13,9 @@ carries out what"):
 - a fault on one of several agents of this process is carried out inside it: a killed agent
   stops for good (its vehicle gets no setpoint and no heartbeat, its liveliness token goes),
   a stopped one sends nothing (setpoints, bus) for ``duration_s``, as if frozen.
+
+Loss windows and partitions are carried out by the link proxy and the neighbour inbox; the
+leader's process records each in metrics.json when it begins and when it ends.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ import time
 from typing import TYPE_CHECKING
 
 from gcs.faults import FaultKind, FaultRecord, FaultTarget, ProcessFault
+from gcs.links.impair import LossWindow, Partition
 from gcs.service import lifecycle
 from gcs.service.outcome import EventKind
 
@@ -52,6 +56,10 @@ class ServiceFaults:
             mine += plan.of(FaultTarget.SERVICE)
         self.pending = sorted(mine, key=lambda f: f.t_s)
         self.frozen: dict[int, float] = {}  # agent -> wall time it thaws
+        links = plan.links
+        windows: list[LossWindow | Partition] = [*links.windows, *links.partitions]
+        self.link_faults = sorted(windows, key=lambda w: w.t0_s) if svc.leader_id in hosted else []
+        self._link_open: list[tuple[LossWindow | Partition, FaultRecord]] = []
 
     def due(self, svc: FormationService, t_s: float) -> None:
         """Carry out every fault due at scenario time ``t_s``; thaw frozen agents."""
@@ -62,6 +70,23 @@ class ServiceFaults:
                 svc.outcome.add(EventKind.FAULT, t_s, s, f"agent {s} thawed: it steps again")
         while self.pending and self.pending[0].t_s <= t_s + 1e-9:
             self._carry_out(svc, self.pending.pop(0), t_s)
+        self._note_link_faults(svc, t_s)
+
+    def _note_link_faults(self, svc: FormationService, t_s: float) -> None:
+        """Record each loss window or partition as it begins, and its end in its effect."""
+        for w, record in list(self._link_open):
+            if t_s >= w.t1_s - 1e-9:
+                self._link_open.remove((w, record))
+                record.effect.append(f"over at t = {t_s:.2f} s")
+                svc.write_fault_log()
+        while self.link_faults and self.link_faults[0].t0_s <= t_s + 1e-9:
+            w = self.link_faults.pop(0)
+            about = w.agents if isinstance(w, LossWindow) else frozenset().union(*w.groups)
+            by = "the neighbour inbox" if isinstance(w, Partition) or not w.mavlink else \
+                "the link proxy" + (" and the neighbour inbox" if w.neighbour else "")
+            record = svc.outcome.fault(FaultRecord(w.describe(), t_s, by, svc.sim_now(float("nan")), about))
+            self._link_open.append((w, record))
+            svc.write_fault_log()
 
     def _carry_out(self, svc: FormationService, f: ProcessFault, t_s: float) -> None:
         wall_s = (f.duration_s or 0.0) / max(0.1, svc.config.speedup_hint)

@@ -8,6 +8,8 @@ the link proxy and Zenoh on loopback, free ports, every process stopped by PID.
   others fly on; exit code AGENT_LOST;
 - the service killed by a [[fault]]: every vehicle holds within COM_OF_LOSS_T, then lands
   within 15 s at <= 1 m/s on its own failsafes; metrics.json rebuilt; exit code SERVICE_KILLED;
+- a partition and a loss window from the scenario's [[fault]] tables: flown, recorded in
+  metrics.json, no failsafe, the formation forms;
 - a follower landed by someone else is noticed and withdrawn; exit code TAKEN_OVER;
 - SIGTERM lands every vehicle before the demo exits, and COM_OF_TIMED is reset to 0;
 - after a SIGKILL of the demo, run.csv parses to its last step and ``mavswarm metrics DIR``
@@ -152,6 +154,22 @@ def test_a_killed_service_leaves_every_vehicle_to_hold_then_land_softly(tmp_path
         assert hold - t0 <= 0.5 + 1.1, (s, seen)  # COM_OF_LOSS_T, seen at the next 1 Hz HEARTBEAT
         down = next((t, what) for t, what in seen if what.startswith("touch-down"))
         assert down[0] - t0 <= 15.0 and float(down[1].split()[2]) <= 1.0, (s, seen)
+
+
+def test_a_partition_and_a_loss_window_from_the_scenario_file_are_flown_and_recorded(tmp_path):
+    # agents 3 and 4 cut off from 1 and 2 for 1.5 s (3's neighbour is the leader: it extrapolates
+    # the leader's plan meanwhile), then 50 % loss on every link that touches 2 for 3 s
+    faults = ('[[fault]]\nkind = "partition"\nt_s = 4.0\nduration_s = 1.5\ngroups = [[1, 2], [3, 4]]\n'
+              '[[fault]]\nkind = "loss"\nt_s = 7.0\nduration_s = 3.0\nloss = 0.5\nagents = [2]\n')
+    sc = _scenario(tmp_path, faults, duration=20.0)
+    demo, out, _ = _demo(tmp_path, ["--scenario", str(sc)])
+    rc = _finish(demo)
+    assert rc == 0, demo.text()
+    m = _metrics(out)
+    assert [f["what"].split()[0] for f in m["faults"]] == ["partition", "loss"], m["faults"]
+    assert not [e for e in m["events"] if e["kind"].startswith("failsafe")], m["events"]
+    assert "neighbour 1 stale" in demo.text()  # the partition was felt by 3, and survived
+    assert all(e < 0.1 for e in _errors(m).values()), _errors(m)
 
 
 def test_a_follower_landed_by_someone_else_is_noticed(tmp_path):

@@ -223,3 +223,10 @@ def test_the_neighbour_inbox_delays_loses_and_partitions_per_receiver():
     clock["sim"] = 10.5
     assert inbox.before(11.0, 2)[1].t_sim_s == 10.2 and inbox.before(11.0, 3)[1].t_sim_s == 9.9
     assert inbox.lost == 1
+
+
+def test_link_faults_describe_themselves_for_metrics_json():
+    w = LossWindow(5.0, 8.0, Impairment(0.5, 0.05, 0.02), frozenset({2, 3}), mavlink=True, neighbour=False)
+    assert w.describe() == "loss 50 %, 50 +- 20 ms on MAVLink link touching agents [2, 3] from t = 5 s to 8 s"
+    p = Partition(4.0, 5.5, (frozenset({1, 2}), frozenset({3})))
+    assert p.describe() == "partition [1, 2] | [3] of the neighbour links from t = 4 s to 5.5 s"
