@@ -7,7 +7,10 @@ a step on time (every T = 0.3 s) needs none. A re-send keeps its stamp: a timed 
 applies it on arrival and does not count it late. Disarmed vehicles get none. Each new
 setpoint goes out ``SETPOINT_COPIES`` times back to back: one lost datagram (docs/faults.md)
 then costs the vehicle nothing, where it would otherwise wait for the next re-send (lockstep)
-or go without for a step.
+or go without for a step. A stream that has had no new setpoint for twice the re-send age
+(the first steps after OFFBOARD entry, whose u_0 goes out early; a slow step) is re-sent in
+``SETPOINT_COPIES`` too: under 20 % loss three single re-sends in a row are lost often enough
+(0.8 %) to trip a vehicle's offboard-loss failsafe once in a few runs.
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ class SetpointStream:
         self.params = params
         self.max_age_wall_s = KEEP_ALIVE_OF_LOSS * offboard_timeout_sim_s / max(0.1, float(speedup))
         self._lock = threading.Lock()
-        self._last: dict[int, tuple[str, tuple, float]] = {}
+        self._last: dict[int, tuple[str, tuple, float, float]] = {}  # kind, args, last sent, new at
         self.resent = 0
 
     def rotors(self, link: MavlinkLink, omega_rad_s: np.ndarray, apply_at_s: float | None = None) -> None:
@@ -43,7 +46,8 @@ class SetpointStream:
         with self._lock:
             for _ in range(SETPOINT_COPIES):
                 link.send_rotor_speeds(w, apply_at_s)
-            self._last[link.sysid] = ("rotor", (w, apply_at_s), time.monotonic())
+            now = time.monotonic()
+            self._last[link.sysid] = ("rotor", (w, apply_at_s), now, now)
 
     def attitude(self, link: MavlinkLink, q_wxyz_enu_flu: np.ndarray, thrust_n: float,
                  apply_at_s: float | None = None) -> None:
@@ -51,21 +55,24 @@ class SetpointStream:
         with self._lock:
             for _ in range(SETPOINT_COPIES):
                 link.send_attitude(q_wxyz_enu_flu, f, apply_at_s)
-            self._last[link.sysid] = ("att", (q_wxyz_enu_flu, f, apply_at_s), time.monotonic())
+            now = time.monotonic()
+            self._last[link.sysid] = ("att", (q_wxyz_enu_flu, f, apply_at_s), now, now)
 
     def forget(self, sysid: int) -> None:
         with self._lock:
             self._last.pop(sysid, None)
 
     def keep_alive(self, links: Mapping[int, MavlinkLink], skip: Collection[int] = ()) -> int:
-        """Re-send every remembered setpoint older than ``max_age_wall_s``; how many were."""
+        """Re-send every remembered setpoint older than ``max_age_wall_s``; how many datagrams went."""
         now, n = time.monotonic(), 0
         with self._lock:
-            for s, (kind, args, t) in list(self._last.items()):
+            for s, (kind, args, t, new_t) in list(self._last.items()):
                 if now - t < self.max_age_wall_s or s in skip or s not in links:
                     continue
-                (links[s].send_rotor_speeds if kind == "rotor" else links[s].send_attitude)(*args)
-                self._last[s] = (kind, args, now)
-                n += 1
+                send = links[s].send_rotor_speeds if kind == "rotor" else links[s].send_attitude
+                for _ in range(SETPOINT_COPIES if now - new_t >= 2 * self.max_age_wall_s else 1):
+                    send(*args)
+                    n += 1
+                self._last[s] = (kind, args, now, new_t)
             self.resent += n
         return n
