@@ -14,10 +14,11 @@ import numpy as np
 
 from gcs.control.formation import Formation
 from gcs.control.references import Reference
+from vehicles.frames import MAP_RANGE_M
 
 __all__ = ["MAX_START_M", "SAME_SLOT_M", "check_start_position", "check_slot_separation", "check_slots"]
 
-MAX_START_M = 10_000.0  # a start this far from the origin (any axis) is refused: the map projection's range
+MAX_START_M = MAP_RANGE_M  # a start this far from the origin (any axis) is refused: the simulated map's range
 SAME_SLOT_M = 1e-3  # two slots closer than this are one slot
 _SAMPLES_PER_S = 10.0  # the reference is sampled this densely to find where the slots go
 

@@ -28,7 +28,7 @@ __all__ = [
     "euler_to_quat", "quat_to_euler", "quat_multiply", "quat_normalize",
     "quat_enu_flu_to_ned_frd", "quat_ned_frd_to_enu_flu",
     "euler_enu_to_ned", "euler_ned_to_enu", "yaw_enu_to_ned", "yaw_ned_to_enu",
-    "wrap_pi", "local_ned_to_geodetic", "geodetic_to_local_ned", "EARTH_RADIUS_M",
+    "wrap_pi", "local_ned_to_geodetic", "geodetic_to_local_ned", "EARTH_RADIUS_M", "MAP_RANGE_M",
     "body_rates_to_euler_rates", "euler_rates_to_body_rates",
     "rows_enu_to_ned", "rows_flu_to_frd", "rows_euler_to_quat", "rows_quat_to_euler",
     "rows_quat_enu_flu_to_ned_frd", "rows_euler_enu_to_ned",
@@ -39,6 +39,7 @@ T_NED_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 # x_flu = T_FLU_FRD @ x_frd (its own inverse).
 T_FLU_FRD = np.diag([1.0, -1.0, -1.0])
 EARTH_RADIUS_M = 6_371_000.0
+MAP_RANGE_M = 10_000.0  # the flat-earth map (local_ned_to_geodetic) is used within +- this of the origin
 
 
 def enu_to_ned(v_enu: Sequence[float] | np.ndarray) -> np.ndarray:

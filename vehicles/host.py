@@ -81,8 +81,7 @@ LOCKSTEP_ALIVE_WALL_S = 1.0  # ... longer while its controller sent anything wit
 LOCKSTEP_MAX_WALL_S = 30.0  # ... but never longer than this
 STALE_READ_WALL_S = 0.1  # a controller is judged silent only on sockets read at most this long ago
 LISTEN_CREDIT_MAX_S = 0.2  # simulated s one look at the sockets may credit (2x the longest burst, 0.1 s)
-MAX_START_XY_M = 10_000.0  # a start beyond this from the origin is refused (the map projection's range)
-MAX_START_Z_M = 10_000.0
+MAX_START_XY_M = MAX_START_Z_M = frames.MAP_RANGE_M  # a start beyond the map is refused
 MAX_EPOCH_AGE_S = 30 * 86400.0  # --epoch: at most this long ago (time_boot_ms wraps after 49.7 days) ...
 MAX_EPOCH_AHEAD_S = 3600.0  # ... or this far ahead
 RCVBUF_BYTES = 1 << 20  # each vehicle's receive buffer: absorbs a burst while the host is not scheduled
