@@ -224,7 +224,7 @@ class Endpoint:
         ap = self.host.fleet.autopilots[self.index]
         events = ap.drain_events()
         if events:
-            self._send_frames([self.encoder.statustext(sev, text) for sev, text in events])
+            self._send_frames([f for sev, text in events for f in self.encoder.statustexts(sev, text)])
         if ap.config is not self.params.config:  # the autopilot changed its own settings (COM_OF_TIMED reset)
             changed = ap.config.timed_setpoints != self.params.config.timed_setpoints
             self.params.config = ap.config
@@ -243,7 +243,7 @@ class Endpoint:
                 self._last_report.clear()
             self._last_report[kind] = now
             log.warning("vehicle %d: %s", self.sysid, text)
-            self._send_frames([self.encoder.statustext(severity, text)])
+            self._send_frames(self.encoder.statustexts(severity, text))
 
     # ------------------------------------------------------------------ inbound
     def receive(self) -> None:

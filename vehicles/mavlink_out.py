@@ -40,8 +40,10 @@ from vehicles.mavlink_io import (
 )
 from vehicles.mavlink_signing import SIGNED_FLAG, Signer, SigningKey
 
-__all__ = ["Snapshot", "TelemetryEncoder", "STREAMABLE", "FAST", "READS_VIEW", "COUNTERS", "wire_count"]
+__all__ = ["Snapshot", "TelemetryEncoder", "STATUSTEXT_CHARS", "STREAMABLE", "FAST", "READS_VIEW", "COUNTERS",
+           "wire_count"]
 
+STATUSTEXT_CHARS = 50  # STATUSTEXT.text: longer texts go out in chunks
 _HEADER = struct.Struct("<BBBBBBBHB")
 _CRC = struct.Struct("<H")
 FAST = (mav.MAVLink_local_position_ned_message, mav.MAVLink_attitude_quaternion_message, mav.MAVLink_attitude_message)
@@ -125,6 +127,7 @@ class TelemetryEncoder:
         self._mav = mav.MAVLink(None, srcSystem=sysid, srcComponent=COMPONENT_ID)
         self._signer = Signer(signing) if signing is not None else None
         self._flags = SIGNED_FLAG if signing is not None else 0
+        self._text_id = 0  # the last chunked STATUSTEXT's id
         self._streamers = {
             mav.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
             mav.MAVLINK_MSG_ID_ATTITUDE: self._attitude,
@@ -254,8 +257,22 @@ class TelemetryEncoder:
         return self.pack(mav.MAVLink_param_value_message(name.encode("ascii"), value,
                                                          mav.MAV_PARAM_TYPE_REAL32, count, index))
 
-    def statustext(self, severity: int, text: str) -> bytes:
-        return self.pack(mav.MAVLink_statustext_message(severity, text[:50].encode("ascii", "replace")))
+    def statustext(self, severity: int, text: str, text_id: int = 0, chunk_seq: int = 0) -> bytes:
+        """One STATUSTEXT frame: ``text`` up to its 50 characters (one chunk of ``text_id``)."""
+        return self.pack(mav.MAVLink_statustext_message(severity, text[:STATUSTEXT_CHARS].encode("ascii", "replace"),
+                                                        text_id, chunk_seq))
+
+    def statustexts(self, severity: int, text: str) -> list[bytes]:
+        """``text`` as STATUSTEXT frames: one if it fits in 50 characters, else MAVLink 2's
+        chunks (one ``id``, ``chunk_seq`` 0, 1, ...; a text that fills its last chunk gets an
+        empty one, since a shorter chunk is what ends a text), as PX4 sends long texts."""
+        if len(text) <= STATUSTEXT_CHARS:
+            return [self.statustext(severity, text)]
+        self._text_id = self._text_id % 0xFFFF + 1  # 1..65535: 0 is "not chunked"
+        parts = [text[i:i + STATUSTEXT_CHARS] for i in range(0, len(text), STATUSTEXT_CHARS)]
+        if len(parts[-1]) == STATUSTEXT_CHARS:
+            parts.append("")
+        return [self.statustext(severity, part, self._text_id, k) for k, part in enumerate(parts[:256])]
 
     def timesync(self, tc1_ns: int, ts1: int) -> bytes:
         return self.pack(mav.MAVLink_timesync_message(tc1_ns, ts1))

@@ -194,3 +194,24 @@ def test_every_message_the_encoder_builds_is_what_pymavlink_packs():
                         mav.MAVLink_param_value_message(b"PHY_MASS_KG", 1.4, mav.MAV_PARAM_TYPE_REAL32, 40, 3))):
         ref.seq = enc._mav.seq
         assert build() == bytes(msg.pack(ref))
+
+
+def test_a_long_statustext_goes_in_chunks_and_comes_back_whole():
+    from gcs.links.mavlink.types import TextChunks
+    enc = mout.TelemetryEncoder(7)
+    parser = mav.MAVLink(None)
+    for text in ("short", "x" * 50, "Failsafe: " + "a very long reason, " * 6, "y" * 100):
+        frames = enc.statustexts(4, text)
+        msgs = [parser.parse_char(f) for f in frames]
+        assert len(frames) == (1 if len(text) <= 50 else len(text) // 50 + 1)
+        assert all(m.get_type() == "STATUSTEXT" for m in msgs)
+        if len(frames) > 1:  # one id, numbered chunks
+            assert len({m.id for m in msgs}) == 1 and msgs[0].id != 0
+            assert [m.chunk_seq for m in msgs] == list(range(len(frames)))
+        chunks = TextChunks()
+        got = [chunks.add(m) for m in msgs]
+        assert got[:-1] == [None] * (len(msgs) - 1) and got[-1] == text
+    # a lost middle chunk shows as such, and the text still ends
+    msgs = [parser.parse_char(f) for f in enc.statustexts(4, "z" * 120)]
+    chunks = TextChunks()
+    assert chunks.add(msgs[0]) is None and chunks.add(msgs[2]) == "z" * 50 + "[...]" + "z" * 20

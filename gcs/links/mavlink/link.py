@@ -44,6 +44,7 @@ from gcs.links.mavlink.types import (
     LinkError,
     LinkLost,
     LinkTimeout,
+    TextChunks,
     is_real,
     text_of,
 )
@@ -121,6 +122,7 @@ class MavlinkLink(RequestProtocol):
         self.rx_unauthenticated = 0  # the vehicle's frames dropped: unsigned or badly signed (with a key)
         self._warned_signing = False
         self.statustexts: deque[tuple[float, int, str]] = deque(maxlen=50)  # (wall s, MAV_SEVERITY, text)
+        self._texts = TextChunks()  # chunked STATUSTEXTs being put together
         self._latest: dict[str, mav.MAVLink_message] = {}
         self._stop = threading.Event()
         self._hub = hub
@@ -491,6 +493,7 @@ class MavlinkLink(RequestProtocol):
             return
         self.rx_counts[name] = self.rx_counts.get(name, 0) + 1
         became_connected = False
+        text = self._texts.add(msg) if name == "STATUSTEXT" else None
         with self._cond:
             if name == "HEARTBEAT":
                 if msg.type == mav.MAV_TYPE_GCS:
@@ -508,8 +511,8 @@ class MavlinkLink(RequestProtocol):
                 self._param_values[text_of(msg.param_id)] = msg
             elif name == "TIMESYNC":
                 self._on_timesync(msg, now)
-            elif name == "STATUSTEXT":
-                self.statustexts.append((now, int(msg.severity), text_of(msg.text)))
+            elif text is not None:
+                self.statustexts.append((now, int(msg.severity), text))
             self._latest[name] = msg
             advanced = self._telemetry.update(msg, now)
             if advanced and name == "LOCAL_POSITION_NED":
@@ -521,9 +524,9 @@ class MavlinkLink(RequestProtocol):
             elif name in ("HOME_POSITION", "GLOBAL_POSITION_INT") and self._telemetry.home_amsl_m is not None:
                 self._skip_ids.add(mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT)
             self._cond.notify_all()
-        if name == "STATUSTEXT":
+        if text is not None:
             level = logging.WARNING if msg.severity <= mav.MAV_SEVERITY_WARNING else logging.INFO
-            log.log(level, "vehicle %d says: %s", self.sysid, text_of(msg.text))
+            log.log(level, "vehicle %d says: %s", self.sysid, text)
         if became_connected:
             log.info("vehicle %d connected (from %s:%d)", self.sysid, *self._vehicle_addr)
             self._notify(True)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from typing import Any
 
 from vehicles.checks import check_numbers, is_real
 from vehicles.mavlink_signing import SigningKey
@@ -14,7 +15,7 @@ from pymavlink.dialects.v20 import common as mav
 
 __all__ = [
     "LinkConfig", "CommandAck", "LinkError", "LinkTimeout", "LinkLost", "LinkClosed", "CommandRejected",
-    "CommandTimeout", "is_real", "enum_name", "text_of",
+    "CommandTimeout", "is_real", "enum_name", "text_of", "TextChunks",
 ]
 
 
@@ -52,6 +53,32 @@ class CommandTimeout(LinkError, TimeoutError):
 
 def text_of(raw: bytes | str) -> str:
     return (raw.decode("utf-8", "replace") if isinstance(raw, (bytes, bytearray)) else str(raw)).rstrip("\x00")
+
+
+class TextChunks:
+    """STATUSTEXTs put together: MAVLink 2 sends a text longer than 50 characters as chunks
+    of one ``id`` (``chunk_seq`` 0, 1, ...), the first shorter than 50 ending it. A lost chunk
+    reads "[...]"; at most ``MAX_PENDING`` texts wait for their end (the oldest goes)."""
+
+    MAX_PENDING = 8
+
+    def __init__(self) -> None:
+        self._pending: dict[int, dict[int, str]] = {}
+
+    def add(self, msg: Any) -> str | None:
+        """The whole text once ``msg`` (a STATUSTEXT) completes one; None while it waits."""
+        text = text_of(msg.text)
+        tid = int(getattr(msg, "id", 0) or 0)
+        if tid == 0:
+            return text
+        parts = self._pending.setdefault(tid, {})
+        parts[int(getattr(msg, "chunk_seq", 0) or 0)] = text
+        if len(text) >= 50:
+            if len(self._pending) > self.MAX_PENDING:
+                self._pending.pop(next(iter(self._pending)))
+            return None
+        del self._pending[tid]
+        return "".join(parts.get(k, "[...]") for k in range(max(parts) + 1))
 
 
 def enum_name(enum: str, value: int) -> str:
