@@ -113,6 +113,21 @@ class SimClockProbe:
                     got[sysid] = (now, tb, now_unix)
         return got
 
+    def drain_for(self, seconds: float, tick_s: float = 0.02) -> int:
+        """Stay a live peer for ``seconds`` and read every datagram (a client that reads its
+        streams); how many came."""
+        n, end = 0, time.monotonic() + seconds
+        while (left := end - time.monotonic()) > 0:
+            self.keep_alive()
+            try:
+                while True:
+                    self.sock.recv(65535)
+                    n += 1
+            except BlockingIOError:
+                pass
+            time.sleep(min(tick_s, left))
+        return n
+
     def idle(self, seconds: float) -> None:
         """Let time pass while staying a live peer (the streams are dropped by the kernel)."""
         end = time.monotonic() + seconds

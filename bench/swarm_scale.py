@@ -133,16 +133,7 @@ def measure(n: int, args: argparse.Namespace) -> Row:
         received = [0]
 
         def read_streams(seconds: float) -> None:
-            end = time.monotonic() + seconds
-            while (left := end - time.monotonic()) > 0:
-                probe.keep_alive()
-                try:
-                    while True:
-                        probe.sock.recv(65535)
-                        received[0] += 1
-                except BlockingIOError:
-                    pass
-                time.sleep(min(0.02, left))
+            received[0] += probe.drain_for(seconds)
 
         read_streams(1.0)
         received[0] = 0
@@ -186,16 +177,7 @@ def single(args: argparse.Namespace) -> int:
         got = [0]
 
         def read(seconds: float) -> None:
-            end = time.monotonic() + seconds
-            while (left := end - time.monotonic()) > 0:
-                probe.keep_alive()
-                try:
-                    while True:
-                        probe.sock.recv(65535)
-                        got[0] += 1
-                except BlockingIOError:
-                    pass
-                time.sleep(min(0.05, left))
+            got[0] += probe.drain_for(seconds, 0.05)
         streaming = _cpu([p], args.window, read)
         print(f"one `mavswarm vehicle` of {args.repo}: idle {idle:.2f} % of a core, streaming to one client "
               f"{streaming:.2f} % ({got[0] / args.window:.0f} datagrams/s); load {os.getloadavg()[0]:.2f}")
