@@ -18,11 +18,14 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Collection, Mapping
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from gcs.links.mavlink.link import MavlinkLink
 from vehicles.params import QuadParams
+
+if TYPE_CHECKING:  # (annotations only: mavswarm simulate takes SETPOINT_COPIES without the MAVLink stack)
+    from gcs.links.mavlink.link import MavlinkLink
 
 __all__ = ["SetpointStream", "KEEP_ALIVE_OF_LOSS", "SETPOINT_COPIES"]
 
