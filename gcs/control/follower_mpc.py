@@ -362,10 +362,14 @@ class FollowerMpc:
             q0[3 * n] = sep.slack_l1
         pattern = np.zeros_like(self._amat, dtype=bool)
         pattern[4 * n:] = True
+        settings = QpSettings(config.eps_abs, config.eps_rel, config.max_iter, config.warm_start)
         self._solver = make_dense_solver(config.backend, self._hessian(), q0, self._amat, self._lb, self._ub,
-                                         lower, upper,
-                                         QpSettings(config.eps_abs, config.eps_rel, config.max_iter, config.warm_start),
-                                         a_pattern=pattern | (np.abs(self._amat) > 0))
+                                         lower, upper, settings, a_pattern=pattern | (np.abs(self._amat) > 0))
+        # With no vehicle in range the separation rows are empty: the same QP without them (the
+        # step's usual case; fewer rows for the back-end to carry), its row bounds copied over.
+        self._solver_free = self._solver if not self._n_sep else make_dense_solver(
+            config.backend, self._hessian(), q0, self._amat[:4 * n], self._lb, self._ub, lower[:4 * n],
+            upper[:4 * n], settings)
         self._data.bind_bounds(self._solver.row_lower, self._solver.row_upper)  # written in place
         self._rows_active = False  # the separation block of A holds rows
         self._maps: dict[tuple[int, int], np.ndarray] = {}  # (age, plan rows) -> path map, live config's
@@ -423,7 +427,10 @@ class FollowerMpc:
         count_before = len(self._offsets)
         self._apply_offsets(new)
         if len(new) != count_before:  # the Hessian scales with the number of neighbours
-            self._solver.update(h=self._hessian())
+            h = self._hessian()
+            self._solver.update(h=h)
+            if self._solver_free is not self._solver:
+                self._solver_free.update(h=h)
         log.info("follower MPC offsets now %s", {j: d.tolist() for j, d in new.items()})
 
     def set_iteration_limit(self, max_iter: int) -> None:
@@ -431,6 +438,7 @@ class FollowerMpc:
         if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
             raise ValueError(f"max_iter must be an int >= 1, got {max_iter!r}")
         self._solver.set_iteration_limit(max_iter)
+        self._solver_free.set_iteration_limit(max_iter)
 
     # --- one step --------------------------------------------------------------------------
     def _predicted_lag(self) -> np.ndarray:
@@ -536,8 +544,15 @@ class FollowerMpc:
         a_new = None
         if self._n_sep and (d.scalars[1] < self._reach2 or extra or self._rows_active):
             used, a_new = self._separation(ids, k, extra, cooperative)
-        solver = self._solver
-        solver.update_rows(d.q, a_new)
+        if self._rows_active or self._solver_free is self._solver:
+            solver = self._solver
+            solver.update_rows(d.q, a_new)
+        else:
+            solver = self._solver_free  # (A's separation block is empty: not sent, the rows not carried)
+            m4 = 4 * self._built.horizon
+            solver.row_lower[:] = d.lower[:m4]
+            solver.row_upper[:] = d.upper[:m4]
+            solver.update_rows(d.q)
         sol = solver.solve()
         x0 = x.copy()
         n = self._built.horizon
