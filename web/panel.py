@@ -282,10 +282,12 @@ class ControlPanel:
         self._latest = telem
         followers = tuple(str(s) for s in sorted(telem) if telem[s].role is Role.FOLLOWER)
         if followers and tuple(self._follower.options) != followers:
-            keep = self._follower.value if self._follower.value in followers else followers[0]
+            was = self._follower.value
+            keep = was if was in followers else followers[0]
             self._follower.options = followers
             self._follower.value = keep  # type: ignore[misc]
-            self._fill_offset()
+            if keep != was:  # the same follower chosen: what the user typed for it stays
+                self._fill_offset()
         n_lead = sum(m.role is Role.LEADER for m in telem.values())
         self._summary.content = (f"**Service:** {'alive' if service_alive else 'not seen'} | "
                                  f"**vehicles:** {len(telem)} ({n_lead} leader, "
