@@ -182,7 +182,7 @@ class VerifyingParser(mav.MAVLink):
         self.reset()
         return self.parse_buffer(data) or []
 
-    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+    def check_signature(self, msgbuf: bytes | bytearray, srcSystem: int, srcComponent: int) -> bool:
         secret = self.signing.secret_key
         assert secret is not None
         if not hmac.compare_digest(hashlib.sha256(secret + bytes(msgbuf[:-6])).digest()[:6], bytes(msgbuf[-6:])):

@@ -53,6 +53,8 @@ def test_a_signed_link_flies_a_signed_vehicle_and_its_tlog_reads_back(tmp_path):
         link.set_param("MIS_TAKEOFF_ALT", 2.5)
         link.land()
         assert link.rx_unauthenticated == 0
+        # Signed frames take the fast decoder (the verifier's check), not pymavlink's byte-wise parser.
+        assert link.slow_decodes == 0 and sum(link.rx_counts.values()) > 100
     # The .tlog has both directions, every frame signed; pymavlink reads it (no key needed to read).
     log = mavutil.mavlink_connection(str(tlog), dialect="common")
     kinds, signed, total = set(), 0, 0

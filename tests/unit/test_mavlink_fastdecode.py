@@ -13,7 +13,7 @@ os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import common as mav
 from pymavlink.generator import mavcrc
 
-from gcs.links.mavlink.fastdecode import decode_frame, x25_crc
+from gcs.links.mavlink.fastdecode import decode_frame, lazy_frame, x25_crc
 
 _INT_RANGES = {"int8_t": (-128, 127), "uint8_t": (0, 255), "int16_t": (-32768, 32767), "uint16_t": (0, 65535),
                "int32_t": (-2**31, 2**31 - 1), "uint32_t": (0, 2**32 - 1), "int64_t": (-2**63, 2**63 - 1),
@@ -91,3 +91,35 @@ def test_odd_frames_are_left_to_pymavlink():
     assert decode_frame(bytes(signer.heartbeat_encode(2, 12, 0, 0, 4).pack(signer))) is None
     v1 = bytes.fromhex("fe09000101000000000002030c0403") + b"\x00\x00"
     assert decode_frame(v1) is None
+
+
+def test_signed_frames_decode_as_the_verifying_parser_does_once_the_verifier_accepts_them():
+    from vehicles.mavlink_signing import SigningKey, VerifyingParser, key_from_passphrase, sign_outgoing
+
+    key = SigningKey(key_from_passphrase("fast-signed"))
+    tx = mav.MAVLink(None, srcSystem=5, srcComponent=1)
+    sign_outgoing(tx, key)
+    rng = random.Random(5)
+    fast, slow = VerifyingParser(key), VerifyingParser(key)
+
+    def verify(frame: bytes) -> bool:
+        return fast.check_signature(frame, frame[5], frame[6])
+
+    for cls in (mav.MAVLink_local_position_ned_message, mav.MAVLink_heartbeat_message,
+                mav.MAVLink_statustext_message, mav.MAVLink_command_ack_message):
+        packet = bytes(_random_message(cls, rng, False).pack(tx))
+        ref = slow.parse_datagram(packet)[0]
+        assert ref.get_signed() and slow.problem(ref) is None
+        got = decode_frame(packet, verify=verify)
+        assert got is not None and got.get_signed() and fast.problem(got) is None
+        assert got.to_dict() == ref.to_dict() and bytes(got.get_msgbuf()) == packet
+        assert decode_frame(packet, verify=verify) is None  # the same frame again: a replay, refused
+        assert decode_frame(packet) is None  # signed, but no verifier: left to pymavlink
+    lazy = lazy_frame(packet := bytes(_random_message(mav.MAVLink_attitude_quaternion_message, rng, False).pack(tx)),
+                      0, len(packet), verify)
+    assert lazy is not None and lazy.get_signed() and lazy.q1 == _reference(packet).q1
+    forged = bytearray(bytes(_random_message(mav.MAVLink_heartbeat_message, rng, False).pack(tx)))
+    forged[-1] ^= 0xFF
+    assert decode_frame(bytes(forged), verify=verify) is None
+    open_tx = mav.MAVLink(None, srcSystem=5, srcComponent=1)
+    assert decode_frame(bytes(open_tx.heartbeat_encode(2, 12, 0, 0, 4).pack(open_tx)), verify=verify) is None

@@ -13,9 +13,12 @@ into the same ``MAVLink_<name>_message`` object pymavlink would build, with:
 - per message id, the payload layout planned once (pymavlink's own struct, field order and
   array lengths, MAVLink 2's truncated trailing zeros padded back).
 
-A frame it does not take (MAVLink 1, signed, an unknown id, a bad CRC or length) returns
+A frame it does not take (MAVLink 1, an unknown id, a bad CRC or length; a signed frame
+unless a ``verify`` is given, and then an unsigned one or one ``verify`` refuses) returns
 None; the caller then hands the bytes to pymavlink, so odd input is handled exactly as
-before (and a signed frame is verified where signing is configured).
+before. With signing configured the link passes its verifier's own signature check as
+``verify`` (the very check pymavlink's parser calls), so a swarm that signs its MAVLink
+decodes as fast as an open one.
 """
 
 from __future__ import annotations
@@ -23,18 +26,23 @@ from __future__ import annotations
 import binascii
 import os
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import common as mav
 
-from gcs.links.mavlink.peek import MAVLINK2_STX
+from gcs.links.mavlink.peek import MAVLINK2_STX, SIGNED_FLAG
 
-__all__ = ["x25_crc", "checked_msgid", "decode_frame", "LazyMessage", "lazy_frame", "LAZY_MSG_IDS"]
+__all__ = ["x25_crc", "checked_msgid", "decode_frame", "LazyMessage", "lazy_frame", "LAZY_MSG_IDS", "Verify"]
 
 _REV = bytes(int(f"{i:08b}"[::-1], 2) for i in range(256))  # each byte's bits reversed
 _V2_HEADER = 10
+_SIGNATURE = 13
+
+Verify = Callable[[bytes], bool]
+"""A signed frame's check: its whole bytes (signature block included) -> authentic."""
 
 
 def x25_crc(data: bytes, extra: int | None = None) -> int:
@@ -63,14 +71,17 @@ def _plan(cls: Any) -> _Plan:
 _PLANS: dict[int, _Plan] = {mid: _plan(cls) for mid, cls in mav.mavlink_map.items()}
 
 
-def checked_msgid(data: bytes, start: int = 0, end: int | None = None) -> int | None:
-    """The message id of the unsigned MAVLink 2 frame ``data[start:end]`` if its length and
-    CRC check out (and its id is known); else None (see the module doc)."""
+def checked_msgid(data: bytes, start: int = 0, end: int | None = None, verify: Verify | None = None) -> int | None:
+    """The message id of the MAVLink 2 frame ``data[start:end]`` if its length and CRC check
+    out (and its id is known); else None (see the module doc). Without ``verify`` only an
+    unsigned frame is taken; with it only a signed one that ``verify`` accepts (after its CRC)."""
     end = len(data) if end is None else end
-    if end - start < _V2_HEADER + 2 or data[start] != MAVLINK2_STX or data[start + 2]:
-        return None  # too short, MAVLink 1, or an incompat flag (signed)
+    signed = verify is not None
+    if end - start < _V2_HEADER + 2 or data[start] != MAVLINK2_STX or data[start + 2] != (SIGNED_FLAG if signed
+                                                                                            else 0):
+        return None  # too short, MAVLink 1, or other incompat flags than asked for
     crc_at = start + _V2_HEADER + data[start + 1]
-    if crc_at + 2 != end:
+    if crc_at + 2 + (_SIGNATURE if signed else 0) != end:
         return None
     msgid = data[start + 7] | data[start + 8] << 8 | data[start + 9] << 16
     plan = _PLANS.get(msgid)
@@ -80,21 +91,24 @@ def checked_msgid(data: bytes, start: int = 0, end: int | None = None) -> int | 
     c = binascii.crc_hqx(plan.extra_rev, c)
     if (_REV[c & 0xFF] << 8) | _REV[c >> 8] != data[crc_at] | data[crc_at + 1] << 8:
         return None
+    if verify is not None and not verify(data[start:end]):
+        return None
     return msgid
 
 
 def _payload(data: bytes, start: int, end: int, size: int) -> bytes:
-    """The frame's payload, MAVLink 2's truncated trailing zeros restored to ``size`` bytes."""
-    payload = data[start + _V2_HEADER:end - 2]
+    """The payload of the frame ``data[start:end]`` (a signature block after its CRC is
+    skipped), MAVLink 2's truncated trailing zeros restored to ``size`` bytes."""
+    payload = data[start + _V2_HEADER:start + _V2_HEADER + data[start + 1]]
     n = len(payload)
     return payload + bytes(size - n) if n < size else payload[:size]
 
 
-def decode_frame(data: bytes, start: int = 0, end: int | None = None) -> Any | None:
-    """The message of the unsigned MAVLink 2 frame ``data[start:end]`` (a whole frame, as
-    ``split_frames`` gives it), or None if this decoder does not take it (see the module doc)."""
+def decode_frame(data: bytes, start: int = 0, end: int | None = None, verify: Verify | None = None) -> Any | None:
+    """The message of the MAVLink 2 frame ``data[start:end]`` (a whole frame, as ``split_frames``
+    gives it), or None if this decoder does not take it (see the module doc and ``checked_msgid``)."""
     end = len(data) if end is None else end
-    msgid = checked_msgid(data, start, end)
+    msgid = checked_msgid(data, start, end, verify)
     if msgid is None:
         return None
     return _build(_PLANS[msgid], msgid, data, start, end)
@@ -113,12 +127,16 @@ def _build(plan: _Plan, msgid: int, data: bytes, start: int, end: int) -> Any:
         if isinstance(v, bytes):
             values[k] = v.rstrip(b"\x00")
     m = plan.cls(*values)
-    m._header = mav.MAVLink_header(msgid, 0, data[start + 3], data[start + 1], data[start + 4], data[start + 5],
-                                   data[start + 6])
+    incompat = data[start + 2]
+    m._header = mav.MAVLink_header(msgid, incompat, data[start + 3], data[start + 1], data[start + 4],
+                                   data[start + 5], data[start + 6])
     m._msgbuf = bytearray(data[start:end])
-    m._payload = m._msgbuf[6:-2]
-    m._crc = data[end - 2] | data[end - 1] << 8
-    m._signed = False
+    crc_at = start + _V2_HEADER + data[start + 1]
+    m._payload = m._msgbuf[6:crc_at - start]
+    m._crc = data[crc_at] | data[crc_at + 1] << 8
+    m._signed = bool(incompat & SIGNED_FLAG)
+    if m._signed:
+        m._link_id = data[crc_at + 2]
     return m
 
 
@@ -134,10 +152,11 @@ class LazyMessage:
     first use: its stamp (and a quaternion's components) are read at once, everything else
     when asked for. The service keeps 50 Hz of both per vehicle but reads a few a second."""
 
-    __slots__ = ("_data", "_msg", "_msgid", "_name", "_src", "q1", "q2", "q3", "q4", "time_boot_ms")
+    __slots__ = ("_data", "_msg", "_msgid", "_name", "_signed", "_src", "q1", "q2", "q3", "q4", "time_boot_ms")
 
     def __init__(self, data: bytes, msgid: int) -> None:
         self._data, self._msgid, self._msg = data, msgid, None
+        self._signed = bool(data[2] & SIGNED_FLAG)
         self._name = _LAZY_NAME[msgid]
         self._src = data[5]
         unpacker = _LAZY_PREFIX[msgid]
@@ -156,6 +175,9 @@ class LazyMessage:
     def get_srcSystem(self) -> int:
         return self._src
 
+    def get_signed(self) -> bool:
+        return self._signed
+
     def decoded(self) -> Any:
         if self._msg is None:
             self._msg = _build(_PLANS[self._msgid], self._msgid, self._data, 0, len(self._data))
@@ -167,9 +189,10 @@ class LazyMessage:
         return getattr(self.decoded(), name)
 
 
-def lazy_frame(data: bytes, start: int, end: int) -> LazyMessage | None:
-    """A :class:`LazyMessage` of the frame if it is one of ``LAZY_MSG_IDS`` and checks out."""
-    msgid = checked_msgid(data, start, end)
+def lazy_frame(data: bytes, start: int, end: int, verify: Verify | None = None) -> LazyMessage | None:
+    """A :class:`LazyMessage` of the frame if it is one of ``LAZY_MSG_IDS`` and checks out
+    (``verify``: as for :func:`checked_msgid`)."""
+    msgid = checked_msgid(data, start, end, verify)
     if msgid is None or msgid not in _LAZY_PREFIX:
         return None
     return LazyMessage(data if start == 0 and end == len(data) else data[start:end], msgid)

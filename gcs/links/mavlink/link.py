@@ -22,7 +22,7 @@ import numpy as np
 os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import common as mav
 
-from gcs.links.mavlink.fastdecode import LAZY_MSG_IDS, decode_frame, lazy_frame
+from gcs.links.mavlink.fastdecode import LAZY_MSG_IDS, Verify, decode_frame, lazy_frame
 from gcs.links.mavlink.liveness import is_lost
 from gcs.links.mavlink.peek import split_frames
 from gcs.links.mavlink.protocol import ParamRejected, RequestProtocol
@@ -100,6 +100,7 @@ class MavlinkLink(RequestProtocol):
         if config.signing is not None:
             sign_outgoing(self._tx, config.signing)  # pymavlink signs every frame _send packs
         self._rx = VerifyingParser(config.signing)
+        self._verify: Verify | None = self._check_signed if config.signing is not None else None
         self._tx_lock = threading.Lock()
         self._cond = threading.Condition()
         self._telemetry = TelemetryStore(sysid)
@@ -115,6 +116,7 @@ class MavlinkLink(RequestProtocol):
         self.tx_counts: dict[str, int] = {}
         self.rx_counts: dict[str, int] = {}  # decoded messages of our vehicle, by name
         self.skipped_counts: dict[str, int] = {}  # our vehicle's frames left undecoded, by name
+        self.slow_decodes = 0  # frames the fast decoder left to pymavlink (odd, unsigned with a key, forged)
         self.command_retries = 0
         self._hb_seen = 0  # the vehicle's HEARTBEATs received
         self._hb_at_mode_cmd = 0  # ... when our last arm / mode / land command was accepted
@@ -474,12 +476,13 @@ class MavlinkLink(RequestProtocol):
                     name = mav.mavlink_map[f.msgid].msgname
                     self.skipped_counts[name] = self.skipped_counts.get(name, 0) + 1
                     continue
-                # pymavlink only for what the fast decoder leaves (signed, v1, bad CRC; with signing
-                # configured, everything: it verifies the signatures)
-                fast = None
-                if self._rx.signing.secret_key is None:  # (the hot streams: decoded only when read)
-                    fast = lazy_frame(data, f.start, f.end) if f.msgid in LAZY_MSG_IDS else \
-                        decode_frame(data, f.start, f.end)
+                # pymavlink only for what the fast decoder leaves (v1, bad CRC; with signing configured,
+                # a frame unsigned or not passing the verifier's check, which pymavlink then repeats)
+                # (the hot streams: decoded only when read)
+                fast = lazy_frame(data, f.start, f.end, self._verify) if f.msgid in LAZY_MSG_IDS else \
+                    decode_frame(data, f.start, f.end, self._verify)
+                if fast is None:
+                    self.slow_decodes += 1
                 for msg in [fast] if fast is not None else self._rx.parse_datagram(packet):
                     self._handle(msg, now)
 
@@ -527,6 +530,10 @@ class MavlinkLink(RequestProtocol):
         if became_connected:
             log.info("vehicle %d connected (from %s:%d)", self.sysid, *self._vehicle_addr)
             self._notify(True)
+
+    def _check_signed(self, frame: bytes) -> bool:
+        """A signed frame's signature and timestamp, by the verifier's own check (fast path)."""
+        return self._rx.check_signature(frame, frame[5], frame[6])
 
     def _authentic(self, msg: mav.MAVLink_message) -> bool:
         """With a key only the vehicle's validly signed frames count (one warning says why not)."""
