@@ -334,6 +334,10 @@ def _add_service_flags(p: argparse.ArgumentParser, demo: bool = False) -> None:
     p.add_argument("--no-lockstep", action="store_true",
                    help="let the vehicles run on when a setpoint is late (default: they wait for it, "
                         "so live runs match `mavswarm simulate` at any --speedup, at the cost of real time)")
+    p.add_argument("--streams", choices=("auto", "full", "lean"), default="auto",
+                   help="telemetry asked of each vehicle once connected: full (its defaults: position and "
+                        "attitude at 50 Hz, ~144 messages/s), lean (only what the service reads, position and "
+                        "attitude every 60 ms at T = 0.3 s, ~45 messages/s) or auto (lean above 25 vehicles)")
 
 
 def _add_formation(sub: argparse._SubParsersAction) -> None:

@@ -131,6 +131,7 @@ def config_from_args(args: argparse.Namespace, scenario: Scenario, bus: BusConfi
         land_at_end=args.land_at_end, land_on_exit=not getattr(args, "hold_on_exit", False),
         compensate_latency=not getattr(args, "no_latency_compensation", False),
         lockstep=not getattr(args, "no_lockstep", False),
+        streams=getattr(args, "streams", "auto"),
         followers_wait_s=getattr(args, "followers_wait", 10.0),
         follower=follower_config_from_args(args, scenario),
         speedup_hint=args.speedup,

@@ -19,7 +19,9 @@ from vehicles.dynamics import DynamicsModel
 from vehicles.mavlink_signing import SigningKey
 from vehicles.params import PAPER_QUAD, QuadParams
 
-__all__ = ["ServiceConfig", "RunState", "InfoSwitch"]
+STREAM_CHOICES = ("auto", "full", "lean")  # ServiceConfig.streams (gcs.service.streams)
+
+__all__ = ["ServiceConfig", "RunState", "InfoSwitch", "STREAM_CHOICES"]
 
 
 @dataclass(frozen=True)
@@ -62,6 +64,7 @@ class ServiceConfig:
     faults: FaultPlan = NO_FAULTS
     kill_in_process: bool = False  # a service kill fault is a dead stop in-process (demo), not a SIGKILL
     signing: SigningKey | None = None  # MAVLink 2 signing on every vehicle link (None: open)
+    streams: str = "auto"  # telemetry asked of the vehicles: gcs.service.streams ("auto": lean for big swarms)
 
     def __post_init__(self) -> None:
         agents = tuple(self.formation.agents) if self.agents is None else tuple(int(a) for a in self.agents)
@@ -79,6 +82,8 @@ class ServiceConfig:
             raise ValueError("faults must be a FaultPlan")
         if not self.stale_after_samples < self.hold_after_samples:
             raise ValueError("need 0 < stale_after_samples < hold_after_samples")
+        if self.streams not in STREAM_CHOICES:
+            raise ValueError(f"streams must be one of {STREAM_CHOICES}, got {self.streams!r}")
         object.__setattr__(self, "follower", replace(self.follower, info=self.info))
 
     def host_of(self, sysid: int) -> str:

@@ -27,7 +27,7 @@ from gcs.links.mavlink.telemetry import FlightMode, LandedState, VehicleTelemetr
 from gcs.links.mavlink.tlog import RecordingLink, TlogWriter
 from gcs.links.wire import Command, ReplyStatus, Role, ServiceStatus
 from gcs.links.zenoh.bus import AgentPort, ZenohBus
-from gcs.service import actions, lifecycle, viewers
+from gcs.service import actions, lifecycle, streams, viewers
 from gcs.service.arena import Arena
 from gcs.service.commands import Action, CommandContext, Phase, decide
 from gcs.service.config import RunState, ServiceConfig
@@ -233,6 +233,10 @@ class FormationService:
             link.wait_connected(max(0.1, deadline - time.monotonic()))
             link.wait_telemetry_after(-1.0, max(0.1, deadline - time.monotonic()))
         log.info("connected to vehicles %s", sorted(self.links))
+        if streams.lean(c.streams, len(self.links)):
+            period = streams.lean_period_s(self.T)
+            streams.request_lean(self.links, period, c.connect_timeout_s)
+            self.timing.telemetry_period_s = period  # (a vehicle that refused streams on the finer grid)
         self.warm_up()
 
     def set_timed(self, on: bool, sysids: Iterable[int] | None = None) -> None:

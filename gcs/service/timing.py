@@ -1,5 +1,6 @@
 """When the formation service samples its vehicles, and when its setpoints act: the lead D
-(a whole number of 20 ms telemetry periods covering the recent transport time), the step grid
+(a whole number of telemetry periods covering the recent transport time: 20 ms, or the lean
+period a big swarm is asked for, gcs.service.streams), the step grid
 t_0 lies on, and what every setpoint measured (docs/architecture.md, "Threads and time").
 No sockets and no clocks here: the service passes simulated times in.
 """
@@ -13,7 +14,7 @@ import numpy as np
 
 __all__ = ["TELEMETRY_PERIOD_S", "SAMPLE_GRID_S", "MAX_AHEAD_S", "StepTiming"]
 
-TELEMETRY_PERIOD_S = 0.02  # the vehicles' 50 Hz position/attitude streams (sim time)
+TELEMETRY_PERIOD_S = 0.02  # the vehicles' default 50 Hz position/attitude streams (sim time)
 SAMPLE_GRID_S = 0.04  # the telemetry grid (20 ms) and P4's 40 ms samples
 MARGIN_WALL_S = 0.003  # scheduling slack on top of the measured transport (wall seconds)
 FIRST_GUESS_WALL_S = 0.008  # transport assumed before any is measured (solve + two hops, wall)
@@ -26,6 +27,7 @@ class StepTiming:
     """The lead D and the step grid, and what every step's setpoints measured (sim s)."""
 
     sample_s: float  # T
+    telemetry_period_s: float = TELEMETRY_PERIOD_S  # the position/attitude streams' period (sim s)
     transport_s: list[float] = field(default_factory=list)  # sample stamp -> setpoint at the vehicle
     _recent: list[float] = field(default_factory=list)  # the transport times the lead adapts to
     cold_solve_wall_s: float = 0.0  # the slowest solver's first (cold) solve, measured at warm-up
@@ -41,28 +43,29 @@ class StepTiming:
         tens of ms, iterated to convergence from hover), so its lead covers twice the cold
         solve measured at warm-up, and at least T/2 (at rest on the ground nothing is
         predicted; in the air the prediction is good over that long)."""
-        most = max(1, int(math.floor(0.5 * self.sample_s / TELEMETRY_PERIOD_S + 1e-9)))
+        period = self.telemetry_period_s
+        most = max(1, int(math.floor(0.5 * self.sample_s / period + 1e-9)))
         if first:
             need = (2.0 * self.cold_solve_wall_s + FIRST_GUESS_WALL_S + MARGIN_WALL_S) * sim_rate
-            n = max(most, int(math.ceil(need / TELEMETRY_PERIOD_S - 1e-9)))
-            return min(n * TELEMETRY_PERIOD_S, MAX_AHEAD_S)
+            n = max(most, int(math.ceil(need / period - 1e-9)))
+            return min(n, int(math.floor(MAX_AHEAD_S / period + 1e-9))) * period
         if self._recent:
             need = float(np.percentile(self._recent[-WINDOW:], 95))
         else:
             need = ((rtt_s or 0.0) + FIRST_GUESS_WALL_S) * sim_rate
         need += MARGIN_WALL_S * sim_rate
-        n = min(most, max(1, int(math.ceil(need / TELEMETRY_PERIOD_S - 1e-9))))
-        return n * TELEMETRY_PERIOD_S
+        n = min(most, max(1, int(math.ceil(need / period - 1e-9))))
+        return n * period
 
     @property
     def grid_s(self) -> float:
         """t_0 lies on multiples of this: the shortest whole number of steps T that is also a
-        multiple of the sample grid (0.6 s for T = 0.3 s). Every t_k is then on the vehicles'
-        telemetry and P4 grids, and every process of a spread swarm steps at the same
-        instants, whenever it started."""
+        multiple of the sample grid and of the telemetry period (0.6 s for T = 0.3 s). Every
+        t_k is then on the vehicles' telemetry and P4 grids, and every process of a spread
+        swarm steps at the same instants, whenever it started."""
         for n in range(1, 101):
-            q = n * self.sample_s / SAMPLE_GRID_S
-            if abs(q - round(q)) < 1e-6:
+            qs = (n * self.sample_s / SAMPLE_GRID_S, n * self.sample_s / self.telemetry_period_s)
+            if all(abs(q - round(q)) < 1e-6 for q in qs):
                 return round(n * self.sample_s, 9)
         return SAMPLE_GRID_S
 

@@ -316,12 +316,12 @@ class MavlinkLink(RequestProtocol):
         return self._mode_command(mav.MAV_CMD_NAV_LAND, [0.0, 0.0, 0.0, math.nan, math.nan, math.nan, math.nan],
                                   tries=tries)
 
-    def set_message_interval(self, msg_id: int, hz: float) -> CommandAck:
+    def set_message_interval(self, msg_id: int, hz: float, tries: int | None = None) -> CommandAck:
         """Stream ``msg_id`` at ``hz`` (0 stops it; negative is a ValueError)."""
         if not is_real(hz) or hz < 0.0:
             raise ValueError(f"message rate must be a finite number >= 0 Hz, got {hz!r}")
         interval_us = -1.0 if hz == 0.0 else 1e6 / hz
-        return self.command_long(mav.MAV_CMD_SET_MESSAGE_INTERVAL, [float(msg_id), interval_us])
+        return self.command_long(mav.MAV_CMD_SET_MESSAGE_INTERVAL, [float(msg_id), interval_us], tries=tries)
 
     # ----- setpoints -----
 
