@@ -22,6 +22,7 @@ from collections.abc import Collection, Mapping
 import numpy as np
 
 from gcs.links.mavlink.link import MavlinkLink
+from gcs.links.mavlink.protocol import mav
 from vehicles.params import QuadParams
 
 __all__ = ["SetpointStream", "KEEP_ALIVE_OF_LOSS", "SETPOINT_COPIES"]
@@ -37,26 +38,27 @@ class SetpointStream:
         self.params = params
         self.max_age_wall_s = KEEP_ALIVE_OF_LOSS * offboard_timeout_sim_s / max(0.1, float(speedup))
         self._lock = threading.Lock()
-        self._last: dict[int, tuple[str, tuple, float, float]] = {}  # kind, args, last sent, new at
+        self._last: dict[int, tuple[mav.MAVLink_message, float, float]] = {}  # message, last sent, new at
         self.resent = 0
 
     def rotors(self, link: MavlinkLink, omega_rad_s: np.ndarray, apply_at_s: float | None = None) -> None:
         p = self.params
         w = np.clip(np.asarray(omega_rad_s, dtype=float), p.omega_min_rad_s, p.omega_max_rad_s)
         with self._lock:
-            for _ in range(SETPOINT_COPIES):
-                link.send_rotor_speeds(w, apply_at_s)
-            now = time.monotonic()
-            self._last[link.sysid] = ("rotor", (w, apply_at_s), now, now)
+            self._sent(link, link.send_rotor_speeds(w, apply_at_s))
 
     def attitude(self, link: MavlinkLink, q_wxyz_enu_flu: np.ndarray, thrust_n: float,
                  apply_at_s: float | None = None) -> None:
         f = min(max(0.0, float(thrust_n)), self.params.thrust_max_n)
         with self._lock:
-            for _ in range(SETPOINT_COPIES):
-                link.send_attitude(q_wxyz_enu_flu, f, apply_at_s)
-            now = time.monotonic()
-            self._last[link.sysid] = ("att", (q_wxyz_enu_flu, f, apply_at_s), now, now)
+            self._sent(link, link.send_attitude(q_wxyz_enu_flu, f, apply_at_s))
+
+    def _sent(self, link: MavlinkLink, msg: mav.MAVLink_message) -> None:
+        """A new setpoint just went: its other copies, and remember it (call with the lock held)."""
+        for _ in range(SETPOINT_COPIES - 1):
+            link.resend(msg)
+        now = time.monotonic()
+        self._last[link.sysid] = (msg, now, now)
 
     def forget(self, sysid: int) -> None:
         with self._lock:
@@ -66,13 +68,12 @@ class SetpointStream:
         """Re-send every remembered setpoint older than ``max_age_wall_s``; how many datagrams went."""
         now, n = time.monotonic(), 0
         with self._lock:
-            for s, (kind, args, t, new_t) in list(self._last.items()):
+            for s, (msg, t, new_t) in list(self._last.items()):
                 if now - t < self.max_age_wall_s or s in skip or s not in links:
                     continue
-                send = links[s].send_rotor_speeds if kind == "rotor" else links[s].send_attitude
                 for _ in range(SETPOINT_COPIES if now - new_t >= 2 * self.max_age_wall_s else 1):
-                    send(*args)
+                    links[s].resend(msg)  # (the values as sent: no conversion again)
                     n += 1
-                self._last[s] = (kind, args, now, new_t)
+                self._last[s] = (msg, now, new_t)
             self.resent += n
         return n

@@ -4,6 +4,8 @@ judged on the vehicles' own stamps, never on wall time."""
 
 from __future__ import annotations
 
+import itertools
+
 import pytest
 
 from gcs.links.mavlink.link import MavlinkLink
@@ -24,6 +26,6 @@ def test_a_vehicle_asked_for_lean_streams_samples_on_the_lean_grid():
         stamps = [t]
         for _ in range(15):
             stamps.append(link.wait_telemetry_after(stamps[-1], 30.0).t_sim_s)
-        assert {round(b - a, 6) for a, b in zip(stamps, stamps[1:])} == {period}
+        assert {round(b - a, 6) for a, b in itertools.pairwise(stamps)} == {period}
         assert all(round(s / period, 6) == round(s / period) for s in stamps)  # on the absolute grid
         assert link.skipped_counts.get("ATTITUDE", 0) == skipped.get("ATTITUDE", 0)  # off

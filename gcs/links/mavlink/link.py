@@ -325,11 +325,13 @@ class MavlinkLink(RequestProtocol):
 
     # ----- setpoints -----
 
-    def send_rotor_speeds(self, omega_rad_s: Sequence[float] | np.ndarray, apply_at_s: float | None = None) -> None:
+    def send_rotor_speeds(self, omega_rad_s: Sequence[float] | np.ndarray,
+                          apply_at_s: float | None = None) -> mav.MAVLink_message:
         """SET_ACTUATOR_CONTROL_TARGET group 0, controls[i] = Omega_i / Omega_max (rotors 1..4).
 
         ``apply_at_s``: the vehicle's simulated time to apply it at, sent as ``time_usec``
-        (a vehicle with COM_OF_TIMED = 1 waits for it); None sends 0, "no timestamp"."""
+        (a vehicle with COM_OF_TIMED = 1 waits for it); None sends 0, "no timestamp".
+        Returns the message (:meth:`resend` sends it again, signed anew)."""
         w = np.asarray(omega_rad_s, dtype=float)
         lo, hi = self.params.omega_min_rad_s, self.params.omega_max_rad_s
         if w.shape != (4,):
@@ -338,14 +340,14 @@ class MavlinkLink(RequestProtocol):
         if not np.all(np.isfinite(w)) or np.any(w < lo) or np.any(w > hi):
             raise ValueError(f"rotor speeds must be finite and in [{lo}, {hi}] rad/s, got {w.tolist()}")
         controls = [float(v) / hi for v in w] + [0.0] * 4
-        self._check_open()
-        self._send(self._tx.set_actuator_control_target_encode(
+        return self.resend(self._tx.set_actuator_control_target_encode(
             _stamp(apply_at_s, 1_000_000), 0, self.sysid, self.config.vehicle_compid, controls))
 
     def send_attitude(self, q_wxyz_enu_flu: Sequence[float] | np.ndarray, thrust_n: float,
-                      apply_at_s: float | None = None) -> None:
+                      apply_at_s: float | None = None) -> mav.MAVLink_message:
         """SET_ATTITUDE_TARGET: attitude (FLU->ENU, unit wxyz) as NED->FRD, thrust F / F_max;
-        ``apply_at_s`` as for :meth:`send_rotor_speeds` (sent as ``time_boot_ms``)."""
+        ``apply_at_s`` as for :meth:`send_rotor_speeds` (sent as ``time_boot_ms``). Returns
+        the message, as :meth:`send_rotor_speeds` does."""
         q = np.asarray(q_wxyz_enu_flu, dtype=float)
         if q.shape != (4,) or not np.all(np.isfinite(q)) or abs(float(np.linalg.norm(q)) - 1.0) > 1e-3:
             raise ValueError(f"attitude must be a finite unit quaternion (w, x, y, z), got {q.tolist()}")
@@ -356,10 +358,16 @@ class MavlinkLink(RequestProtocol):
         ignore_rates = (mav.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
                         | mav.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
                         | mav.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
-        self._check_open()
-        self._send(self._tx.set_attitude_target_encode(
+        return self.resend(self._tx.set_attitude_target_encode(
             _stamp(apply_at_s, 1000) & 0xFFFFFFFF, self.sysid, self.config.vehicle_compid, ignore_rates,
             [float(c) for c in q_ned], 0.0, 0.0, 0.0, float(thrust_n) / f_max))
+
+    def resend(self, msg: mav.MAVLink_message) -> mav.MAVLink_message:
+        """Send a setpoint message once more (packed with a new sequence number and signature):
+        a keep-alive or a copy costs no conversion of its values again."""
+        self._check_open()
+        self._send(msg)
+        return msg
 
     # ----- internals -----
 
