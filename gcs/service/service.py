@@ -59,6 +59,7 @@ __all__ = ["FormationService"]
 log = logging.getLogger(__name__)
 
 VIEWER_PERIOD_WALL_S = 0.02  # the side thread's tick: setpoint keep-alive; viewers every 5th
+BUS_CLOCK_REUSE_WALL_S = 0.01  # the bus's stamp check (a limit of STAMP_AHEAD_LIMIT_S) reuses the clock this long
 
 
 class FormationService:
@@ -96,6 +97,7 @@ class FormationService:
         self.build_agents()
         self.links: dict[int, MavlinkLink] = {}
         self.hub = LinkHub()  # one receive thread for every vehicle link
+        self._bus_clock_at: tuple[float, float | None] = (-math.inf, None)  # (wall, value) last worked out
         self.bus = ZenohBus(c.bus, clock=self._bus_clock)  # stamps ahead of the vehicles' clock are dropped
         self._ports: dict[int, AgentPort] = {}
         self._heard: dict[int, NeighbourData] = {}
@@ -460,9 +462,17 @@ class FormationService:
         return rate, max((ln.rtt_s for ln in self.links.values() if ln.rtt_s is not None), default=None)
 
     def _bus_clock(self) -> float | None:
-        """The vehicles' sim time for the bus's stamp check (on Zenoh's threads); None before any link has it."""
+        """The vehicles' sim time for the bus's stamp check (on Zenoh's threads); None before any
+        link has it. Worked out at most every BUS_CLOCK_REUSE_WALL_S: every neighbour message asks,
+        and asking all N links for each of N agents' messages grew as N^2."""
+        now = time.monotonic()
+        wall, value = self._bus_clock_at
+        if now - wall < BUS_CLOCK_REUSE_WALL_S:
+            return value
         times = [t for ln in list(self.links.values()) if (t := ln.sim_time_now_estimate()) is not None]
-        return max(times) if times else None
+        value = max(times) if times else None
+        self._bus_clock_at = (now, value)
+        return value
 
     def sim_now(self, default: float) -> float:
         """The swarm's sim time now: its slowest vehicle's (the links' TIMESYNC estimates). Stamps

@@ -109,10 +109,11 @@ def tlog_types(path: Path) -> dict[str, int]:
     return seen
 
 
-def test_demo_headless_reaches_formation_and_writes_logs(tmp_path):
+@pytest.mark.parametrize("streams", ["auto", "lean"])  # lean: sampled on the 60 ms grid, the same flight
+def test_demo_headless_reaches_formation_and_writes_logs(tmp_path, streams):
     out = tmp_path / "run"
     demo = Proc(["demo", "--headless", "--scenario", "line", "--duration", "10", "--speedup", "2",
-                 f"--base-port={free_base_port(3)}", f"--log-dir={out}", "--log-level=WARNING"],
+                 f"--base-port={free_base_port(3)}", f"--log-dir={out}", "--log-level=WARNING", f"--streams={streams}"],
                 tmp_path / "demo.log")
     try:
         demo.p.wait(200)
