@@ -220,26 +220,36 @@ class FormationService:
         # neither fail a command nor starve the vehicle's ground-station-loss failsafe (docs/faults.md).
         lcfg = LinkConfig(sim_rate_hint=c.speedup_hint, command_tries=10, heartbeat_period_sim_s=0.5,
                           signing=c.signing)
-        for s in self.hosted:
-            host, bind = c.host_of(s), c.link_bind
-            if c.log_dir is not None:
-                link: MavlinkLink = RecordingLink(s, c.ports[s], config=lcfg, params=c.params, hub=self.hub,
-                                                  host=host, bind_host=bind,
-                                                  tlog=TlogWriter(Path(c.log_dir) / f"vehicle-{s}.tlog"))
-            else:
-                link = MavlinkLink(s, c.ports[s], config=lcfg, params=c.params, hub=self.hub, host=host,
-                                   bind_host=bind)
-            self.links[s] = link
-        deadline = time.monotonic() + c.connect_timeout_s
-        for link in self.links.values():
-            link.wait_connected(max(0.1, deadline - time.monotonic()))
-            link.wait_telemetry_after(-1.0, max(0.1, deadline - time.monotonic()))
-        log.info("connected to vehicles %s", sorted(self.links))
-        if streams.lean(c.streams, len(self.links)):
-            period = streams.lean_period_s(self.T)
-            streams.request_lean(self.links, period, c.connect_timeout_s)
+        lean = streams.lean(c.streams, len(self.hosted))
+        period = streams.lean_period_s(self.T)
+        # A vehicle streams to a link once it hears from it: a big swarm is connected a batch at a
+        # time, each batch asked for lean streams before the next is heard, so the receive thread
+        # never has the whole swarm's full rates to read (100 vehicles at ~144 messages/s each
+        # starved it for seconds, and the requests' answers with it).
+        batch = streams.CONNECT_BATCH if lean else len(self.hosted)
+        hosted = list(self.hosted)
+        for i in range(0, len(hosted), batch):
+            group = {s: self._open_link(s, lcfg) for s in hosted[i:i + batch]}
+            self.links.update(group)
+            deadline = time.monotonic() + c.connect_timeout_s
+            for link in group.values():
+                link.wait_connected(max(0.1, deadline - time.monotonic()))
+                link.wait_telemetry_after(-1.0, max(0.1, deadline - time.monotonic()))
+            if lean:
+                streams.request_lean(group, period, c.connect_timeout_s)
+        log.info("connected to vehicles %s%s", sorted(self.links),
+                 f" (lean streams, position and attitude every {period * 1e3:g} ms)" if lean else "")
+        if lean:
             self.timing.telemetry_period_s = period  # (a vehicle that refused streams on the finer grid)
         self.warm_up()
+
+    def _open_link(self, s: int, lcfg: LinkConfig) -> MavlinkLink:
+        c = self.config
+        host, bind = c.host_of(s), c.link_bind
+        if c.log_dir is not None:
+            return RecordingLink(s, c.ports[s], config=lcfg, params=c.params, hub=self.hub, host=host,
+                                 bind_host=bind, tlog=TlogWriter(Path(c.log_dir) / f"vehicle-{s}.tlog"))
+        return MavlinkLink(s, c.ports[s], config=lcfg, params=c.params, hub=self.hub, host=host, bind_host=bind)
 
     def set_timed(self, on: bool, sysids: Iterable[int] | None = None) -> None:
         """COM_OF_TIMED on every flown vehicle (``sysids``: only these) while the service streams

@@ -28,7 +28,8 @@ from gcs.service.config import STREAM_CHOICES
 from gcs.service.fanout import each_link
 from gcs.service.timing import TELEMETRY_PERIOD_S
 
-__all__ = ["LEAN_FROM_VEHICLES", "LEAN_MIN_PERIOD_S", "STREAM_CHOICES", "lean", "lean_period_s", "lean_rates_hz",
+__all__ = ["CONNECT_BATCH", "LEAN_FROM_VEHICLES", "LEAN_MIN_PERIOD_S", "STREAM_CHOICES", "lean", "lean_period_s",
+           "lean_rates_hz",
            "request_lean"]
 
 log = logging.getLogger(__name__)
@@ -36,6 +37,7 @@ log = logging.getLogger(__name__)
 LEAN_FROM_VEHICLES = 25  # "auto": lean above this many vehicles flown by one service
 LEAN_MIN_PERIOD_S = 0.04  # position/attitude no more often than 25 Hz when lean
 LEAN_TRIES = 5  # SET_MESSAGE_INTERVAL tries per stream and vehicle (a starved host answers late)
+CONNECT_BATCH = 10  # a lean swarm is connected this many vehicles at a time, each batch made lean first
 
 # Hz of the other streams when lean (0: off); HEARTBEAT, HOME_POSITION, SYS_STATUS stay as they are.
 _LEAN_OTHERS_HZ = {
@@ -85,6 +87,6 @@ def request_lean(links: Mapping[int, MavlinkLink], period_s: float, deadline_s: 
             link.set_message_interval(msg_id, hz, tries=LEAN_TRIES)
 
     failed = each_link(links, ask, deadline_s, "lean streams")
-    log.info("lean streams asked of %d vehicle(s): position and attitude every %g ms%s", len(links),
-             period_s * 1e3, f"; {len(failed)} kept the defaults" if failed else "")
+    log.debug("lean streams asked of vehicle(s) %s%s", sorted(links), f"; {sorted(failed)} kept the defaults"
+              if failed else "")
     return failed

@@ -67,6 +67,9 @@ _MAX_PACKET = 2048
 #: Message ids the link never decodes: nothing in the link or its telemetry reads them
 #: (``last_message`` of these stays None; ``skipped_counts`` counts them).
 SKIPPED_MSG_IDS: frozenset[int] = frozenset({mav.MAVLINK_MSG_ID_SYSTEM_TIME})
+_REPLY_NAMES = frozenset({"COMMAND_ACK", "PARAM_VALUE"})  # what wakes the request waiters (_replies)
+# ... and what, besides a sample that advanced, wakes the telemetry waiters (_cond): connected, home, clock
+_WAKING_NAMES = frozenset({"HEARTBEAT", "HOME_POSITION", "GLOBAL_POSITION_INT", "TIMESYNC"})
 
 
 class MavlinkLink(RequestProtocol):
@@ -102,7 +105,12 @@ class MavlinkLink(RequestProtocol):
         self._rx = VerifyingParser(config.signing)
         self._verify: Verify | None = self._check_signed if config.signing is not None else None
         self._tx_lock = threading.Lock()
-        self._cond = threading.Condition()
+        # One lock, two wake-ups: telemetry waiters (the control thread) on _cond, command and
+        # parameter waiters (a thread per vehicle during a swarm request) on _replies; so 144
+        # messages a second do not wake a request thread each, a GIL hand-over each.
+        lock = threading.RLock()
+        self._cond = threading.Condition(lock)
+        self._replies = threading.Condition(lock)
         self._telemetry = TelemetryStore(sysid)
         self._clock = SimClockEstimator(config.timesync_window, config.sim_rate_hint)
         self._acks: dict[int, mav.MAVLink_command_ack_message] = {}
@@ -161,6 +169,7 @@ class MavlinkLink(RequestProtocol):
                 return
             self._closed = True
             self._cond.notify_all()
+            self._replies.notify_all()
         self._stop.set()
         if self._hub is not None:
             self._hub.remove(self)
@@ -531,7 +540,10 @@ class MavlinkLink(RequestProtocol):
                 self._skip_ids.add(mav.MAVLINK_MSG_ID_ATTITUDE)
             elif name in ("HOME_POSITION", "GLOBAL_POSITION_INT") and self._telemetry.home_amsl_m is not None:
                 self._skip_ids.add(mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT)
-            self._cond.notify_all()
+            if name in _REPLY_NAMES:
+                self._replies.notify_all()
+            elif advanced or name in _WAKING_NAMES:
+                self._cond.notify_all()
         if name == "STATUSTEXT":
             level = logging.WARNING if msg.severity <= mav.MAV_SEVERITY_WARNING else logging.INFO
             log.log(level, "vehicle %d says: %s", self.sysid, text_of(msg.text))
@@ -590,6 +602,7 @@ class MavlinkLink(RequestProtocol):
             if lost:
                 self._connected = False
                 self._cond.notify_all()
+                self._replies.notify_all()
         if lost:
             log.warning("vehicle %d lost: nothing received for %.1f s", self.sysid, now - self._last_rx_wall_s)
             self._notify(False)

@@ -46,6 +46,7 @@ class RequestProtocol:
     command_retries: int
     _tx: Any
     _cond: threading.Condition
+    _replies: threading.Condition  # on _cond's lock: notified by COMMAND_ACK, PARAM_VALUE, loss and close
     _acks: dict[int, Any]
     _param_values: dict[str, Any]
     _param_lock: threading.Lock
@@ -106,7 +107,7 @@ class RequestProtocol:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0.0:
                     return None
-                self._cond.wait(remaining)
+                self._replies.wait(remaining)
 
     def set_param(self, name: str, value: float, timeout_s: float | None = None,
                   tries: int | None = None) -> float:
@@ -137,7 +138,7 @@ class RequestProtocol:
                         remaining = deadline - time.monotonic()
                         if remaining <= 0.0:
                             break
-                        self._cond.wait(remaining)
+                        self._replies.wait(remaining)
                     got = self._param_values.get(name)
                 if got is None:
                     continue
