@@ -2,7 +2,7 @@
 
 For each N (vehicles, ``--ns``, default 3 6 11 16 21) this runs, as a user would::
 
-    mavswarm demo --headless --scenario spiral --followers N-1 --speedup 1 --duration 20 --log-dir DIR
+    mavswarm demo --headless --scenario spiral --followers N-1 --speedup 1 --duration 20 --log-dir DIR --no-figures
 
 (N vehicle processes + the one service process) and reads ``DIR/metrics.json``:
 
@@ -55,7 +55,7 @@ def run_one(n: int, duration_s: float, scenario: str, info: str, out: Path, shap
     log_dir = out / f"n{n}"
     cmd = [sys.executable, "-m", "mavswarm", "demo", "--headless", f"--scenario={scenario}",
            f"--followers={n - 1}", f"--shape={shape}", f"--info={info}", "--speedup=1", f"--duration={duration_s}",
-           f"--base-port={free_base_port(n)}", f"--log-dir={log_dir}", "--log-level=WARNING"]
+           f"--base-port={free_base_port(n)}", f"--log-dir={log_dir}", "--log-level=WARNING", "--no-figures"]
     load0 = os.getloadavg()[0]
     t0 = time.monotonic()
     with open(out / f"n{n}.log", "wb") as f:
