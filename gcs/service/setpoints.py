@@ -18,12 +18,15 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Collection, Mapping
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from gcs.links.mavlink.link import MavlinkLink
-from gcs.links.mavlink.protocol import mav
 from vehicles.params import QuadParams
+
+if TYPE_CHECKING:  # (annotations only: mavswarm simulate takes SETPOINT_COPIES without the MAVLink stack)
+    from gcs.links.mavlink.link import MavlinkLink
+    from gcs.links.mavlink.protocol import mav
 
 __all__ = ["SetpointStream", "KEEP_ALIVE_OF_LOSS", "SETPOINT_COPIES"]
 
