@@ -27,7 +27,7 @@ from gcs.links.mavlink.telemetry import FlightMode, LandedState, VehicleTelemetr
 from gcs.links.mavlink.tlog import RecordingLink, TlogWriter
 from gcs.links.wire import Command, ReplyStatus, Role, ServiceStatus
 from gcs.links.zenoh.bus import AgentPort, ZenohBus
-from gcs.service import actions, lifecycle, viewers
+from gcs.service import actions, lifecycle, streams, viewers
 from gcs.service.arena import Arena
 from gcs.service.commands import Action, CommandContext, Phase, decide
 from gcs.service.config import RunState, ServiceConfig
@@ -59,6 +59,7 @@ __all__ = ["FormationService"]
 log = logging.getLogger(__name__)
 
 VIEWER_PERIOD_WALL_S = 0.02  # the side thread's tick: setpoint keep-alive; viewers every 5th
+BUS_CLOCK_REUSE_WALL_S = 0.01  # the bus's stamp check (a limit of STAMP_AHEAD_LIMIT_S) reuses the clock this long
 
 
 class FormationService:
@@ -96,6 +97,7 @@ class FormationService:
         self.build_agents()
         self.links: dict[int, MavlinkLink] = {}
         self.hub = LinkHub()  # one receive thread for every vehicle link
+        self._bus_clock_at: tuple[float, float | None] = (-math.inf, None)  # (wall, value) last worked out
         self.bus = ZenohBus(c.bus, clock=self._bus_clock)  # stamps ahead of the vehicles' clock are dropped
         self._ports: dict[int, AgentPort] = {}
         self._heard: dict[int, NeighbourData] = {}
@@ -218,22 +220,36 @@ class FormationService:
         # neither fail a command nor starve the vehicle's ground-station-loss failsafe (docs/faults.md).
         lcfg = LinkConfig(sim_rate_hint=c.speedup_hint, command_tries=10, heartbeat_period_sim_s=0.5,
                           signing=c.signing)
-        for s in self.hosted:
-            host, bind = c.host_of(s), c.link_bind
-            if c.log_dir is not None:
-                link: MavlinkLink = RecordingLink(s, c.ports[s], config=lcfg, params=c.params, hub=self.hub,
-                                                  host=host, bind_host=bind,
-                                                  tlog=TlogWriter(Path(c.log_dir) / f"vehicle-{s}.tlog"))
-            else:
-                link = MavlinkLink(s, c.ports[s], config=lcfg, params=c.params, hub=self.hub, host=host,
-                                   bind_host=bind)
-            self.links[s] = link
-        deadline = time.monotonic() + c.connect_timeout_s
-        for link in self.links.values():
-            link.wait_connected(max(0.1, deadline - time.monotonic()))
-            link.wait_telemetry_after(-1.0, max(0.1, deadline - time.monotonic()))
-        log.info("connected to vehicles %s", sorted(self.links))
+        lean = streams.lean(c.streams, len(self.hosted))
+        period = streams.lean_period_s(self.T)
+        # A vehicle streams to a link once it hears from it: a big swarm is connected a batch at a
+        # time, each batch asked for lean streams before the next is heard, so the receive thread
+        # never has the whole swarm's full rates to read (100 vehicles at ~144 messages/s each
+        # starved it for seconds, and the requests' answers with it).
+        batch = streams.CONNECT_BATCH if lean else len(self.hosted)
+        hosted = list(self.hosted)
+        for i in range(0, len(hosted), batch):
+            group = {s: self._open_link(s, lcfg) for s in hosted[i:i + batch]}
+            self.links.update(group)
+            deadline = time.monotonic() + c.connect_timeout_s
+            for link in group.values():
+                link.wait_connected(max(0.1, deadline - time.monotonic()))
+                link.wait_telemetry_after(-1.0, max(0.1, deadline - time.monotonic()))
+            if lean:
+                streams.request_lean(group, period, c.connect_timeout_s)
+        log.info("connected to vehicles %s%s", sorted(self.links),
+                 f" (lean streams, position and attitude every {period * 1e3:g} ms)" if lean else "")
+        if lean:
+            self.timing.telemetry_period_s = period  # (a vehicle that refused streams on the finer grid)
         self.warm_up()
+
+    def _open_link(self, s: int, lcfg: LinkConfig) -> MavlinkLink:
+        c = self.config
+        host, bind = c.host_of(s), c.link_bind
+        if c.log_dir is not None:
+            return RecordingLink(s, c.ports[s], config=lcfg, params=c.params, hub=self.hub, host=host,
+                                 bind_host=bind, tlog=TlogWriter(Path(c.log_dir) / f"vehicle-{s}.tlog"))
+        return MavlinkLink(s, c.ports[s], config=lcfg, params=c.params, hub=self.hub, host=host, bind_host=bind)
 
     def set_timed(self, on: bool, sysids: Iterable[int] | None = None) -> None:
         """COM_OF_TIMED on every flown vehicle (``sysids``: only these) while the service streams
@@ -456,9 +472,17 @@ class FormationService:
         return rate, max((ln.rtt_s for ln in self.links.values() if ln.rtt_s is not None), default=None)
 
     def _bus_clock(self) -> float | None:
-        """The vehicles' sim time for the bus's stamp check (on Zenoh's threads); None before any link has it."""
+        """The vehicles' sim time for the bus's stamp check (on Zenoh's threads); None before any
+        link has it. Worked out at most every BUS_CLOCK_REUSE_WALL_S: every neighbour message asks,
+        and asking all N links for each of N agents' messages grew as N^2."""
+        now = time.monotonic()
+        wall, value = self._bus_clock_at
+        if now - wall < BUS_CLOCK_REUSE_WALL_S:
+            return value
         times = [t for ln in list(self.links.values()) if (t := ln.sim_time_now_estimate()) is not None]
-        return max(times) if times else None
+        value = max(times) if times else None
+        self._bus_clock_at = (now, value)
+        return value
 
     def sim_now(self, default: float) -> float:
         """The swarm's sim time now: its slowest vehicle's (the links' TIMESYNC estimates). Stamps

@@ -22,7 +22,7 @@ import numpy as np
 os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import common as mav
 
-from gcs.links.mavlink.fastdecode import LAZY_MSG_IDS, decode_frame, lazy_frame
+from gcs.links.mavlink.fastdecode import LAZY_MSG_IDS, Verify, decode_frame, lazy_frame
 from gcs.links.mavlink.liveness import is_lost
 from gcs.links.mavlink.peek import split_frames
 from gcs.links.mavlink.protocol import ParamRejected, RequestProtocol
@@ -68,6 +68,9 @@ _MAX_PACKET = 2048
 #: Message ids the link never decodes: nothing in the link or its telemetry reads them
 #: (``last_message`` of these stays None; ``skipped_counts`` counts them).
 SKIPPED_MSG_IDS: frozenset[int] = frozenset({mav.MAVLINK_MSG_ID_SYSTEM_TIME})
+_REPLY_NAMES = frozenset({"COMMAND_ACK", "PARAM_VALUE"})  # what wakes the request waiters (_replies)
+# ... and what, besides a sample that advanced, wakes the telemetry waiters (_cond): connected, home, clock
+_WAKING_NAMES = frozenset({"HEARTBEAT", "HOME_POSITION", "GLOBAL_POSITION_INT", "TIMESYNC"})
 
 
 class MavlinkLink(RequestProtocol):
@@ -101,8 +104,14 @@ class MavlinkLink(RequestProtocol):
         if config.signing is not None:
             sign_outgoing(self._tx, config.signing)  # pymavlink signs every frame _send packs
         self._rx = VerifyingParser(config.signing)
+        self._verify: Verify | None = self._check_signed if config.signing is not None else None
         self._tx_lock = threading.Lock()
-        self._cond = threading.Condition()
+        # One lock, two wake-ups: telemetry waiters (the control thread) on _cond, command and
+        # parameter waiters (a thread per vehicle during a swarm request) on _replies; so 144
+        # messages a second do not wake a request thread each, a GIL hand-over each.
+        lock = threading.RLock()
+        self._cond = threading.Condition(lock)
+        self._replies = threading.Condition(lock)
         self._telemetry = TelemetryStore(sysid)
         self._clock = SimClockEstimator(config.timesync_window, config.sim_rate_hint)
         self._acks: dict[int, mav.MAVLink_command_ack_message] = {}
@@ -116,6 +125,7 @@ class MavlinkLink(RequestProtocol):
         self.tx_counts: dict[str, int] = {}
         self.rx_counts: dict[str, int] = {}  # decoded messages of our vehicle, by name
         self.skipped_counts: dict[str, int] = {}  # our vehicle's frames left undecoded, by name
+        self.slow_decodes = 0  # frames the fast decoder left to pymavlink (odd, unsigned with a key, forged)
         self.command_retries = 0
         self._hb_seen = 0  # the vehicle's HEARTBEATs received
         self._hb_at_mode_cmd = 0  # ... when our last arm / mode / land command was accepted
@@ -161,6 +171,7 @@ class MavlinkLink(RequestProtocol):
                 return
             self._closed = True
             self._cond.notify_all()
+            self._replies.notify_all()
         self._stop.set()
         if self._hub is not None:
             self._hub.remove(self)
@@ -316,20 +327,22 @@ class MavlinkLink(RequestProtocol):
         return self._mode_command(mav.MAV_CMD_NAV_LAND, [0.0, 0.0, 0.0, math.nan, math.nan, math.nan, math.nan],
                                   tries=tries)
 
-    def set_message_interval(self, msg_id: int, hz: float) -> CommandAck:
+    def set_message_interval(self, msg_id: int, hz: float, tries: int | None = None) -> CommandAck:
         """Stream ``msg_id`` at ``hz`` (0 stops it; negative is a ValueError)."""
         if not is_real(hz) or hz < 0.0:
             raise ValueError(f"message rate must be a finite number >= 0 Hz, got {hz!r}")
         interval_us = -1.0 if hz == 0.0 else 1e6 / hz
-        return self.command_long(mav.MAV_CMD_SET_MESSAGE_INTERVAL, [float(msg_id), interval_us])
+        return self.command_long(mav.MAV_CMD_SET_MESSAGE_INTERVAL, [float(msg_id), interval_us], tries=tries)
 
     # ----- setpoints -----
 
-    def send_rotor_speeds(self, omega_rad_s: Sequence[float] | np.ndarray, apply_at_s: float | None = None) -> None:
+    def send_rotor_speeds(self, omega_rad_s: Sequence[float] | np.ndarray,
+                          apply_at_s: float | None = None) -> mav.MAVLink_message:
         """SET_ACTUATOR_CONTROL_TARGET group 0, controls[i] = Omega_i / Omega_max (rotors 1..4).
 
         ``apply_at_s``: the vehicle's simulated time to apply it at, sent as ``time_usec``
-        (a vehicle with COM_OF_TIMED = 1 waits for it); None sends 0, "no timestamp"."""
+        (a vehicle with COM_OF_TIMED = 1 waits for it); None sends 0, "no timestamp".
+        Returns the message (:meth:`resend` sends it again, signed anew)."""
         w = np.asarray(omega_rad_s, dtype=float)
         lo, hi = self.params.omega_min_rad_s, self.params.omega_max_rad_s
         if w.shape != (4,):
@@ -338,14 +351,14 @@ class MavlinkLink(RequestProtocol):
         if not np.all(np.isfinite(w)) or np.any(w < lo) or np.any(w > hi):
             raise ValueError(f"rotor speeds must be finite and in [{lo}, {hi}] rad/s, got {w.tolist()}")
         controls = [float(v) / hi for v in w] + [0.0] * 4
-        self._check_open()
-        self._send(self._tx.set_actuator_control_target_encode(
+        return self.resend(self._tx.set_actuator_control_target_encode(
             _stamp(apply_at_s, 1_000_000), 0, self.sysid, self.config.vehicle_compid, controls))
 
     def send_attitude(self, q_wxyz_enu_flu: Sequence[float] | np.ndarray, thrust_n: float,
-                      apply_at_s: float | None = None) -> None:
+                      apply_at_s: float | None = None) -> mav.MAVLink_message:
         """SET_ATTITUDE_TARGET: attitude (FLU->ENU, unit wxyz) as NED->FRD, thrust F / F_max;
-        ``apply_at_s`` as for :meth:`send_rotor_speeds` (sent as ``time_boot_ms``)."""
+        ``apply_at_s`` as for :meth:`send_rotor_speeds` (sent as ``time_boot_ms``). Returns
+        the message, as :meth:`send_rotor_speeds` does."""
         q = np.asarray(q_wxyz_enu_flu, dtype=float)
         if q.shape != (4,) or not np.all(np.isfinite(q)) or abs(float(np.linalg.norm(q)) - 1.0) > 1e-3:
             raise ValueError(f"attitude must be a finite unit quaternion (w, x, y, z), got {q.tolist()}")
@@ -356,10 +369,16 @@ class MavlinkLink(RequestProtocol):
         ignore_rates = (mav.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
                         | mav.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
                         | mav.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
-        self._check_open()
-        self._send(self._tx.set_attitude_target_encode(
+        return self.resend(self._tx.set_attitude_target_encode(
             _stamp(apply_at_s, 1000) & 0xFFFFFFFF, self.sysid, self.config.vehicle_compid, ignore_rates,
             [float(c) for c in q_ned], 0.0, 0.0, 0.0, float(thrust_n) / f_max))
+
+    def resend(self, msg: mav.MAVLink_message) -> mav.MAVLink_message:
+        """Send a setpoint message once more (packed with a new sequence number and signature):
+        a keep-alive or a copy costs no conversion of its values again."""
+        self._check_open()
+        self._send(msg)
+        return msg
 
     # ----- internals -----
 
@@ -476,12 +495,13 @@ class MavlinkLink(RequestProtocol):
                     name = mav.mavlink_map[f.msgid].msgname
                     self.skipped_counts[name] = self.skipped_counts.get(name, 0) + 1
                     continue
-                # pymavlink only for what the fast decoder leaves (signed, v1, bad CRC; with signing
-                # configured, everything: it verifies the signatures)
-                fast = None
-                if self._rx.signing.secret_key is None:  # (the hot streams: decoded only when read)
-                    fast = lazy_frame(data, f.start, f.end) if f.msgid in LAZY_MSG_IDS else \
-                        decode_frame(data, f.start, f.end)
+                # pymavlink only for what the fast decoder leaves (v1, bad CRC; with signing configured,
+                # a frame unsigned or not passing the verifier's check, which pymavlink then repeats)
+                # (the hot streams: decoded only when read)
+                fast = lazy_frame(data, f.start, f.end, self._verify) if f.msgid in LAZY_MSG_IDS else \
+                    decode_frame(data, f.start, f.end, self._verify)
+                if fast is None:
+                    self.slow_decodes += 1
                 for msg in [fast] if fast is not None else self._rx.parse_datagram(packet):
                     self._handle(msg, now)
 
@@ -523,13 +543,20 @@ class MavlinkLink(RequestProtocol):
                 self._skip_ids.add(mav.MAVLINK_MSG_ID_ATTITUDE)
             elif name in ("HOME_POSITION", "GLOBAL_POSITION_INT") and self._telemetry.home_amsl_m is not None:
                 self._skip_ids.add(mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT)
-            self._cond.notify_all()
+            if name in _REPLY_NAMES:
+                self._replies.notify_all()
+            elif advanced or name in _WAKING_NAMES:
+                self._cond.notify_all()
         if text is not None:
             level = logging.WARNING if msg.severity <= mav.MAV_SEVERITY_WARNING else logging.INFO
             log.log(level, "vehicle %d says: %s", self.sysid, text)
         if became_connected:
             log.info("vehicle %d connected (from %s:%d)", self.sysid, *self._vehicle_addr)
             self._notify(True)
+
+    def _check_signed(self, frame: bytes) -> bool:
+        """A signed frame's signature and timestamp, by the verifier's own check (fast path)."""
+        return self._rx.check_signature(frame, frame[5], frame[6])
 
     def _authentic(self, msg: mav.MAVLink_message) -> bool:
         """With a key only the vehicle's validly signed frames count (one warning says why not)."""
@@ -578,6 +605,7 @@ class MavlinkLink(RequestProtocol):
             if lost:
                 self._connected = False
                 self._cond.notify_all()
+                self._replies.notify_all()
         if lost:
             log.warning("vehicle %d lost: nothing received for %.1f s", self.sysid, now - self._last_rx_wall_s)
             self._notify(False)
