@@ -78,18 +78,7 @@ class Discretisation(enum.Enum):
     EULER = "euler"  # eq. (14)
 
 
-class FollowerMpcStatus(enum.Enum):
-    SOLVED = "solved"
-    SOLVED_INACCURATE = "solved-inaccurate"
-    MAX_ITER_REACHED = "max-iter-reached"
-    TIME_LIMIT_REACHED = "time-limit-reached"
-    PRIMAL_INFEASIBLE = "primal-infeasible"
-    DUAL_INFEASIBLE = "dual-infeasible"
-    SOLVER_ERROR = "solver-error"
-
-    @property
-    def usable(self) -> bool:
-        return self in (FollowerMpcStatus.SOLVED, FollowerMpcStatus.SOLVED_INACCURATE)
+FollowerMpcStatus = QpStatus  # a solve's status is its QP's (vehicles.qp_backends, either back-end)
 
 
 class FollowerFallback(enum.Enum):
@@ -98,7 +87,6 @@ class FollowerFallback(enum.Enum):
     HOVER = "hover"  # u_tr = 0
 
 
-_QP_STATUS = {s.value: s for s in FollowerMpcStatus}  # QpStatus value -> ours (the same names)
 
 
 def _array(value: object, shape: tuple[int, ...], what: str) -> np.ndarray:
@@ -584,7 +572,7 @@ class FollowerMpc:
     def _result(self, sol: QpSolution, x0: np.ndarray, used: tuple[int, ...]) -> FollowerMpcResult:
         n = self._built.horizon
         n3 = 3 * n
-        status = _QP_STATUS[sol.status.value]
+        status = sol.status
         fallback = FollowerFallback.NONE
         slack = 0.0
         if status.usable and math.isfinite(sol.x.sum()):

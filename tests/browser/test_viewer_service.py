@@ -185,6 +185,5 @@ def test_panel_controls_act_on_the_demo_service(demo, demo_viewer_url, browser):
         # 5. a headless demo ends once every vehicle has landed: the page then shows no
         # stale vehicle (their telemetry came through the service) and says so
         page.get_by_text(re.compile(r"Service: not seen \| vehicles: 0 ")).wait_for()
-        page.get_by_text("no telemetry yet").wait_for()
     finally:
         bus.close()

@@ -270,9 +270,10 @@ LOSS = ["--link-loss", "0.2", "--link-delay-ms", "50", "--link-jitter-ms", "20",
         "--neighbour-loss", "0.2", "--neighbour-delay-ms", "50", "--neighbour-jitter-ms", "20"]
 
 
-_SPIRAL_FLAKY = pytest.mark.xfail(reason="open: the spiral under 20 % loss passed 4 of 4 runs on a quiet machine "
-                                   "after the keep-alive fix (7 of 9 before), but ends far from formation or on a "
-                                   "failsafe when the machine is loaded beyond its 2 cores (bench/faults_loss.py)",
+_SPIRAL_FLAKY = pytest.mark.xfail(reason="open: the spiral under 20 % loss passed 11 of 13 runs at load <= 3.4 after "
+                                   "the keep-alive fix (7 of 9 before; one failure a vehicle's ground-station-loss "
+                                   "LAND, cause not found), and ends far from formation or on a failsafe when the "
+                                   "machine is loaded beyond its 2 cores (bench/faults_loss.py)",
                                    strict=False)
 
 
