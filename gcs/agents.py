@@ -30,6 +30,7 @@ from gcs.control.follower_mpc import (
     FollowerMpcResult,
     InfoPattern,
     NeighbourData,
+    OtherPaths,
     attitude_setpoint_from_u_tr,
     leader_translational_plan,
 )
@@ -132,11 +133,24 @@ class FollowerAgent:
     def neighbours(self) -> tuple[int, ...]:
         return tuple(self.mpc.offsets)
 
+    def predict_others(self, heard: Mapping[int, NeighbourData], now_s: float | None = None,
+                       reuse: OtherPaths | None = None) -> OtherPaths | None:
+        """Every vehicle of ``heard`` predicted for ``step(others=...)``: ``reuse`` (another
+        follower's prediction of the same ``heard`` and ``now_s``) if it was made as this
+        follower predicts, else a new one (None: this follower keeps no separation)."""
+        if not self.mpc.config.separation.enabled:
+            return None
+        if reuse is not None and reuse.spec == self.mpc.paths_spec:
+            return reuse
+        return self.mpc.predict_others(heard, now_s)
+
     def step(self, t_s: float, state: KinematicView, neighbours: Mapping[int, NeighbourData],
              yaw_ref_rad: float, timer: Timer, now_s: float | None = None,
-             others: Mapping[int, NeighbourData] | None = None, attitude_age_s: float = 0.0) -> FollowerStep:
+             others: Mapping[int, NeighbourData] | OtherPaths | None = None,
+             attitude_age_s: float = 0.0) -> FollowerStep:
         """One P2/P3 step. ``others``: the latest data of vehicles outside the neighbour set
-        (any sysid; this follower's own entry is ignored), to keep d_safe from.
+        (any sysid; this follower's own entry is ignored), to keep d_safe from, or their
+        paths predicted once for the step (:meth:`FollowerMpc.predict_others`).
         ``attitude_age_s``: how old the attitude and rates of ``state`` are at ``t_s`` (a live
         sample predicted forward only in position and velocity): the lag state is carried
         over that time by the lag model under the input in force."""
@@ -145,7 +159,10 @@ class FollowerAgent:
         if self.mpc.formulation is FollowerFormulation.LAG_AWARE:
             lag = propagate_lag(lag_state(state, self._thrust_n, self.params), self._u_tr, attitude_age_s,
                                 self.mpc.config.lag)
-        other = None if others is None else {j: d for j, d in others.items() if j != self.sysid}
+        if isinstance(others, OtherPaths):
+            other: Mapping[int, NeighbourData] | OtherPaths | None = others.without((self.sysid,))
+        else:
+            other = None if others is None else {j: d for j, d in others.items() if j != self.sysid}
         t0 = timer()
         res = self.mpc.solve(x_tr, neighbours, now_s=now_s, lag_state=lag, others=other,
                              cooperative=self.cooperative)

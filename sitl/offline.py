@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from gcs.agents import FollowerAgent, LeaderAgent, angle_error_rad, initial_neighbour_data
-from gcs.control.follower_mpc import FollowerMpcConfig, InfoPattern, NeighbourData
+from gcs.control.follower_mpc import FollowerMpcConfig, InfoPattern, NeighbourData, OtherPaths
 from gcs.control.leader_nmpc import LeaderMpcConfig
 from gcs.control.steps import run_steps
 from gcs.links import wire
@@ -244,9 +244,15 @@ def run_offline(config: OfflineConfig, log_path: Path, *, progress: bool = False
             parts.lap("leader")
             heard = dict(bus.latest)  # what everyone published at t_{k-1}
             fsteps = {}
+            shared: OtherPaths | None = None  # everyone heard alike: the others' paths predicted once
             for i, agent in followers.items():
-                h = heard if links is None or not links.neighbour_active else links.heard_by(i, t, at_rest)
-                fs = agent.step(t, vehicles.view(i), h, yaw_ref, timer, others=h)
+                if links is None or not links.neighbour_active:
+                    h = heard
+                    shared = agent.predict_others(heard, reuse=shared)
+                    fs = agent.step(t, vehicles.view(i), h, yaw_ref, timer, others=shared)
+                else:
+                    h = links.heard_by(i, t, at_rest)
+                    fs = agent.step(t, vehicles.view(i), h, yaw_ref, timer, others=h)
                 send(i, AttitudeSetpoint(fs.q_wxyz_enu_flu, fs.thrust_n), t)
                 fsteps[i] = fs
             parts.lap("followers")

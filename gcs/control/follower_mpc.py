@@ -52,7 +52,7 @@ from vehicles.translational import AccelBox, feasible_accel_box
 
 __all__ = [
     "InfoPattern", "NeighbourPrediction", "Discretisation", "FollowerMpcStatus", "FollowerFallback",
-    "NeighbourData", "FollowerMpcConfig", "FollowerMpcResult", "FollowerMpc", "FollowerFormulation",
+    "NeighbourData", "OtherPaths", "FollowerMpcConfig", "FollowerMpcResult", "FollowerMpc", "FollowerFormulation",
     "QpBackend", "SeparationConfig",
     "transition_matrices", "assumed_inputs", "assumed_trajectory", "leader_translational_plan",
     "attitude_setpoint_from_u_tr",
@@ -63,7 +63,7 @@ log = logging.getLogger(__name__)
 _Z_MARGIN_M = 0.01  # how far below the reachable height the relaxed z bound sits
 _V_MARGIN_M_S = 1e-3  # how far outside the full-brake velocity a relaxed speed bound sits
 _BIG = 1e30  # infinity for both back-ends (osqp's OSQP_INFTY)
-DEFAULT_SLOTS = 8  # vehicles per solve the compiled step data takes (neighbours + others to avoid)
+DEFAULT_SLOTS = 8  # neighbours per solve the compiled step data takes (more: rebuilt for them)
 
 
 class NeighbourPrediction(enum.Enum):
@@ -139,6 +139,28 @@ class NeighbourData:
         """What an agent sends its dependants: the whole plan for FULL, its first row for LIMITED."""
         plan = np.asarray(plan, dtype=float)
         return cls(sysid, x_tr, plan if info is InfoPattern.FULL else plan.reshape(-1, 3)[:1], t_s)
+
+
+@dataclass(frozen=True, eq=False)
+class OtherPaths:
+    """The vehicles a follower keeps d_safe from besides its neighbours, predicted over the
+    horizon at one instant (:meth:`FollowerMpc.predict_others`): made once per step and
+    shared by every follower of that step with the same prediction (``spec``), so a swarm
+    of N costs N path predictions per step, not N^2."""
+
+    ids: np.ndarray  # (V,) their sysids
+    paths: np.ndarray  # (V, N + 1, 3) their assumed positions at h = 0..N
+    spec: tuple  # what the prediction depends on (horizon, sample, info, prediction, max age)
+    skip: frozenset[int] = frozenset()  # sysids left out (``without``)
+    rows: dict[int, int] = field(default_factory=dict)  # sysid -> row (filled in when empty)
+
+    def __post_init__(self) -> None:
+        if not self.rows:
+            self.rows.update((int(j), r) for r, j in enumerate(self.ids))
+
+    def without(self, sysids: Collection[int]) -> OtherPaths:
+        """The same paths less those of ``sysids`` (e.g. the follower's own; nothing copied)."""
+        return OtherPaths(self.ids, self.paths, self.spec, self.skip | frozenset(sysids), self.rows)
 
 
 @dataclass(frozen=True, slots=True)
@@ -447,17 +469,40 @@ class FollowerMpc:
         self._maps[(age, plan_len)] = m
         return m
 
-    def _path(self, data: NeighbourData, now_s: float | None, out: np.ndarray | None = None) -> np.ndarray:
-        """(3N + 3,): a neighbour's assumed positions at h = 0..N, aged by its stamp (into ``out``)."""
-        age = 1 if now_s is None else max(0, int(round((now_s - data.t_s) / self._built.sample_s)))
-        rows = data.u_plan.shape[0]
-        m = self._maps.get((age, rows))
-        if m is None:
-            m = self._path_map(age, rows)
-        return m.dot(data.flat, out=out)
+    @property
+    def paths_spec(self) -> tuple:
+        """What :meth:`predict_others` depends on (an :class:`OtherPaths`' ``spec``)."""
+        cfg = self.config
+        return (self._built.horizon, self._built.sample_s, self._built.discretisation, cfg.info, cfg.prediction,
+                cfg.separation.max_age_s)
+
+    def predict_others(self, others: Mapping[int, NeighbourData], now_s: float | None = None) -> OtherPaths:
+        """Every vehicle of ``others`` predicted over the horizon as a neighbour would be (its
+        data aged by its stamp at ``now_s``, else one sample; data older than the
+        separation's ``max_age_s`` left out): pass the result as ``solve(others=...)`` of
+        every follower of the step with this prediction (the followers of one formation)."""
+        if self.config is not self._live:
+            self._refresh_live()
+        n, t_s, max_age = self._built.horizon, self._built.sample_s, self.config.separation.max_age_s
+        ids: list[int] = []
+        paths = np.empty((len(others), 3 * n + 3))
+        maps = self._maps
+        for j, data in others.items():
+            if now_s is None:
+                age = 1
+            elif now_s - data.t_s > max_age:
+                continue
+            else:
+                age = max(0, int(round((now_s - data.t_s) / t_s)))
+            m = maps.get((age, data.u_plan.shape[0]))
+            if m is None:
+                m = self._path_map(age, data.u_plan.shape[0])
+            m.dot(data.flat, out=paths[len(ids)])
+            ids.append(j)
+        return OtherPaths(np.array(ids, dtype=int), paths[:len(ids)].reshape(len(ids), n + 1, 3), self.paths_spec)
 
     def solve(self, x_tr: np.ndarray, neighbours: Mapping[int, NeighbourData], now_s: float | None = None, *,
-              lag_state: np.ndarray | None = None, others: Mapping[int, NeighbourData] | None = None,
+              lag_state: np.ndarray | None = None, others: Mapping[int, NeighbourData] | OtherPaths | None = None,
               cooperative: Collection[int] = ()) -> FollowerMpcResult:
         """Solve P2/P3 at the follower's measured x_tr = [p, v] (ENU).
 
@@ -466,14 +511,14 @@ class FollowerMpc:
         use each data's stamp instead (age rounded to whole samples, at least 0).
         ``lag_state``: the measured [a_x, a_x', a_y, a_y'] for the lag-aware formulation
         (:func:`~gcs.control.follower_model.lag_state`; default: this MPC's own prediction).
-        ``others``: the latest data of any other vehicle to keep d_safe from (the neighbours
-        are kept from in any case; the follower itself must not be among them);
+        ``others``: the latest data of any other vehicle to keep d_safe from, or those
+        vehicles predicted once for the whole step (:meth:`predict_others`; the neighbours
+        are kept from in any case and left out of it; the follower itself must not be among them);
         ``cooperative``: those of them that avoid too (other followers: each takes half).
         """
         d = self._data
         if self.config is not self._live:
             self._refresh_live()
-        cfg = self.config
         xt = x_tr if isinstance(x_tr, np.ndarray) else np.asarray(x_tr, dtype=float)
         x = d.x0
         if self._nx > 6:
@@ -500,29 +545,6 @@ class FollowerMpc:
                 m = self._path_map(age, data.u_plan.shape[0])
             m.dot(data.flat, out=paths[k])
             k += 1
-        ids = self._neighbour_ids
-        extra: list[np.ndarray] = []  # paths beyond the compiled slots
-        if self._n_sep and others:
-            ids = list(ids)
-            max_age, slots, offsets = cfg.separation.max_age_s, d.slots, self._offsets
-            for j, data in others.items():
-                if j in offsets:
-                    continue
-                if now_s is None:
-                    age = 1
-                elif now_s - data.t_s > max_age:
-                    continue
-                else:
-                    age = max(0, int(round((now_s - data.t_s) / t_s)))
-                ids.append(j)
-                m = maps.get((age, data.u_plan.shape[0]))
-                if m is None:
-                    m = self._path_map(age, data.u_plan.shape[0])
-                if k < slots:
-                    m.dot(data.flat, out=paths[k])
-                    k += 1
-                else:
-                    extra.append(m.dot(data.flat))
         d.par[5] = k
         d.trigger()  # q, and the row bounds straight into the back-end's arrays
         if not math.isfinite(d.scalars[0]):  # the sum of x0, q and the bounds (nothing has been sent)
@@ -530,8 +552,10 @@ class FollowerMpc:
             raise ValueError(f"follower {list(self._offsets)}: the QP's data overflows (state {x_tr!r})")
         used: tuple[int, ...] = ()
         a_new = None
-        if self._n_sep and (d.scalars[1] < self._reach2 or extra or self._rows_active):
-            used, a_new = self._separation(ids, k, extra, cooperative)
+        if self._n_sep:
+            near = self._near_others(others, now_s)
+            if d.scalars[1] < self._reach2 or near is not None or self._rows_active:
+                used, a_new = self._separation(k, near, cooperative)
         if self._rows_active or self._solver_free is self._solver:
             solver = self._solver
             solver.update_rows(d.q, a_new)
@@ -594,19 +618,43 @@ class FollowerMpc:
         return FollowerMpcResult(plan[0], plan, status, fallback, sol.iterations, sol.solve_time_s, max(0.0, slack),
                                  used, x0, self._mfull)
 
-    def _separation(self, ids: list[int], count: int, extra: list[np.ndarray],
+    def _near_others(self, others: Mapping[int, NeighbourData] | OtherPaths | None,
+                     now_s: float | None) -> OtherPaths | None:
+        """The vehicles of ``others`` (not neighbours) whose paths come within reach, nearest
+        first, at most ``max_vehicles`` of them; None if none."""
+        if not others:
+            return None
+        if not isinstance(others, OtherPaths):
+            others = self.predict_others(others, now_s)
+        elif others.spec != self.paths_spec:
+            raise ValueError(f"others were predicted for {others.spec}, this follower predicts {self.paths_spec}")
+        if not others.ids.size:
+            return None
+        gap = others.paths[:, 1:] - self._data.p_lin[1:]
+        d2 = np.einsum("vhk,vhk->vh", gap, gap).min(axis=1)
+        for j in (*self._neighbour_ids, *others.skip):  # kept from as neighbours, or left out
+            r = others.rows.get(j)
+            if r is not None:
+                d2[r] = math.inf
+        idx = np.flatnonzero(d2 < self._reach2)
+        if not idx.size:
+            return None
+        idx = idx[np.argsort(d2[idx], kind="stable")[:self.config.separation.max_vehicles]]
+        return OtherPaths(others.ids[idx], others.paths[idx], others.spec)
+
+    def _separation(self, count: int, near_others: OtherPaths | None,
                     cooperative: Collection[int]) -> tuple[tuple[int, ...], np.ndarray | None]:
-        """Fill the separation rows when a vehicle is in range; returns the vehicles used and
-        the new A (None: unchanged)."""
+        """Fill the separation rows when a vehicle is in range (the first ``count``
+        neighbours' slots, ``near_others``); returns the vehicles used and the new A (None:
+        unchanged)."""
         d, n, sep = self._data, self._built.horizon, self.config.separation
-        reach2 = self._reach2
-        near = d.scalars[1] < reach2  # the nearest of the slots in use
-        if extra:
-            gap = np.array(extra).reshape(len(extra), n + 1, 3)[:, 1:] - d.p_lin[1:]
-            near = near or float(np.einsum("vhk,vhk->vh", gap, gap).min()) < reach2
         rows = None
-        if near:
-            all_paths = list(d.paths[:count].reshape(count, n + 1, 3)) + [p.reshape(n + 1, 3) for p in extra]
+        if d.scalars[1] < self._reach2 or near_others is not None:
+            ids = self._neighbour_ids[:count]
+            all_paths = list(d.paths[:count].reshape(count, n + 1, 3))
+            if near_others is not None:
+                ids = ids + [int(j) for j in near_others.ids]
+                all_paths += list(near_others.paths)
             rows, lower, used = separation_rows(d.p_lin, all_paths, np.array([0.5 if j in cooperative else 1.0
                                                                              for j in ids]),
                                                 self._su3, d.p_free, self._d_safe, sep)

@@ -70,7 +70,7 @@ class SeparationConfig:
             raise ValueError(f"SeparationConfig.max_vehicles must be an int >= 1, got {self.max_vehicles!r}")
 
 
-def separation_rows(p_lin: np.ndarray, others: list[np.ndarray], share: np.ndarray, su3: np.ndarray,
+def separation_rows(p_lin: np.ndarray, others: np.ndarray | list[np.ndarray], share: np.ndarray, su3: np.ndarray,
                     p_free: np.ndarray, d_safe_m: float,
                     config: SeparationConfig) -> tuple[np.ndarray, np.ndarray, list[int]]:
     """The rows ``n . Su_h U + s >= bound`` for the nearest vehicles in range.
@@ -85,27 +85,34 @@ def separation_rows(p_lin: np.ndarray, others: list[np.ndarray], share: np.ndarr
     were used), K <= ``config.max_vehicles``.
     """
     reach = d_safe_m + config.range_m
-    d_all = np.array([p_lin - pj for pj in others])  # (V, N+1, 3)
-    dist = np.sqrt(np.einsum("vhk,vhk->vh", d_all, d_all))
-    closest = dist[:, 1:].min(axis=1)
-    near = np.flatnonzero(closest < reach)
+    paths = np.asarray(others)  # (V, N+1, 3)
+    d_all = p_lin - paths
+    d2 = np.einsum("vhk,vhk->vh", d_all, d_all)
+    closest = d2[:, 1:].min(axis=1)
+    near = np.flatnonzero(closest < reach * reach)
     if near.size == 0:
         return np.zeros((0, su3.shape[2])), np.zeros(0), []
-    used = [int(i) for i in near[np.argsort(closest[near])][:config.max_vehicles]]
-    d, norm = d_all[used], dist[used]  # (K, N+1, 3), (K, N+1)
+    used = near[np.argsort(closest[near], kind="stable")][:config.max_vehicles]
+    d, norm = d_all[used], np.sqrt(d2[used])  # (K, N+1, 3), (K, N+1)
     tiny = norm < 1e-6
     if tiny.any():  # on top of each other: separate along +x (any unit vector is safe)
         d[tiny] = (1.0, 0.0, 0.0)
         norm[tiny] = 1.0
     nrm = d / norm[..., None]
     c, s = math.cos(config.keep_right_rad), math.sin(config.keep_right_rad)
-    rot = np.stack([c * nrm[..., 0] - s * nrm[..., 1], s * nrm[..., 0] + c * nrm[..., 1], nrm[..., 2]], axis=-1)
-    normals = np.concatenate([rot[:, 1:], rot[:, :-1]], axis=1)  # (K, 2N, 3): stage h with n_h, then n_{h-1}
+    rot = np.empty_like(nrm)
+    rot[..., 0] = c * nrm[..., 0] - s * nrm[..., 1]
+    rot[..., 1] = s * nrm[..., 0] + c * nrm[..., 1]
+    rot[..., 2] = nrm[..., 2]
     sh = np.asarray(share, float)[used][:, None, None]
-    pj = np.array([others[i][1:] for i in used])  # (K, N, 3)
-    centre = pj + (1.0 - sh) * (p_lin[None, 1:] - pj)  # the point this follower keeps share * d_safe from
-    gap = np.concatenate([centre - p_free[None], centre - p_free[None]], axis=1)  # (K, 2N, 3)
-    su2 = np.concatenate([su3, su3], axis=0)  # (2N, 3, 3N)
-    rows = np.einsum("khc,hcu->khu", normals, su2).reshape(-1, su3.shape[2])
-    lower = (sh[:, :, 0] * d_safe_m + np.einsum("khc,khc->kh", normals, gap)).ravel()
-    return rows, lower, used
+    pj = paths[used, 1:]
+    gap = pj + (1.0 - sh) * (p_lin[None, 1:] - pj) - p_free[None]  # the kept-from point minus p_free (K, N, 3)
+    k, n = len(used), su3.shape[0]
+    rows = np.empty((k, 2 * n, su3.shape[2]))  # stage h with n_h (first N), then with n_{h-1}
+    np.einsum("khc,hcu->khu", rot[:, 1:], su3, out=rows[:, :n])
+    np.einsum("khc,hcu->khu", rot[:, :-1], su3, out=rows[:, n:])
+    lower = np.empty((k, 2 * n))
+    np.einsum("khc,khc->kh", rot[:, 1:], gap, out=lower[:, :n])
+    np.einsum("khc,khc->kh", rot[:, :-1], gap, out=lower[:, n:])
+    lower += sh[:, :, 0] * d_safe_m
+    return rows.reshape(-1, su3.shape[2]), lower.ravel(), [int(i) for i in used]

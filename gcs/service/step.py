@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gcs.agents import FollowerAgent, LeaderAgent, translational_state
-from gcs.control.follower_mpc import InfoPattern, NeighbourData
+from gcs.control.follower_mpc import InfoPattern, NeighbourData, OtherPaths
 from gcs.control.references import Reference
 from gcs.service.failsafe import Freshness, FreshVerdict, freshness
 from gcs.service.predict import advance_neighbour, predict_follower_view, predict_leader_view
@@ -120,6 +120,7 @@ def decide_step(inp: StepInput, leader: LeaderAgent | None, followers: Mapping[i
             decisions[s] = AgentDecision(RotorSetpoint(ls.omega_rad_s), pub, entry, pv)
             yaw_ref = float(ls.euler_ref_rad[2])
     verdicts: dict[int, Freshness] = {}
+    shared: OtherPaths | None = None  # the others' paths, predicted once for the followers that hear alike
     for i, agent in followers.items():
         heard = inp.heard_by.get(i, inp.heard) if inp.heard_by is not None else inp.heard
         f = verdicts[i] = freshness(agent.neighbours, {j: d.t_s for j, d in heard.items()}, inp.t_k,
@@ -131,7 +132,10 @@ def decide_step(inp: StepInput, leader: LeaderAgent | None, followers: Mapping[i
         pv = predict_follower_view(inp.views[i], thrust, inp.predict_s[i], cfg.params)
         dt = inp.ahead_s.get(i, 0.0)  # 0 when timed: everyone's state and data at t_k
         near = {j: advance_neighbour(heard[j], dt) for j in agent.neighbours} if dt > 0 else heard
-        fs = agent.step(inp.t_k, pv, near, yaw_ref, timer, now_s=inp.t_k, others=heard,
+        others: Mapping[int, NeighbourData] | OtherPaths | None = heard
+        if heard is inp.heard:
+            others = shared = agent.predict_others(heard, inp.t_k, reuse=shared)
+        fs = agent.step(inp.t_k, pv, near, yaw_ref, timer, now_s=inp.t_k, others=others,
                         attitude_age_s=inp.predict_s[i])
         pub = NeighbourData.publish(i, translational_state(pv), fs.result.plan, inp.t_k, inp.info)
         entry = LogEntry(False, None, fs.euler_ref_rad, fs.solve_s, fs.result.status.name, fs.result.fallback)
