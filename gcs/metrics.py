@@ -94,6 +94,38 @@ def _pair_min(t: np.ndarray, r: np.ndarray, v: np.ndarray) -> tuple[float, float
     return best, when
 
 
+def _pair_rows(cols: Mapping[int, Mapping[str, np.ndarray]], a: int, b: int
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The rows of vehicles a and b matched by time: t, relative position and velocity
+    (rows with a non-finite value dropped); None if none match."""
+    ta, tb = np.round(cols[a]["t_s"], 6), np.round(cols[b]["t_s"], 6)
+    t, ia, ib = np.intersect1d(ta, tb, return_indices=True)
+    if len(t) == 0:
+        return None
+    r = np.column_stack([cols[a][c][ia] - cols[b][c][ib] for c in ("x_m", "y_m", "z_m")])
+    v = np.column_stack([cols[a][c][ia] - cols[b][c][ib] for c in ("vx_m_s", "vy_m_s", "vz_m_s")])
+    if not (np.isfinite(r).all() and np.isfinite(v).all()):
+        keep = np.isfinite(r).all(axis=1) & np.isfinite(v).all(axis=1)
+        t, r, v = t[keep], r[keep], v[keep]
+        if len(t) == 0:
+            return None
+    return t, r, v
+
+
+def _lower_bounds(t: np.ndarray, p: np.ndarray, vel: np.ndarray, a: int) -> np.ndarray:
+    """For vehicles on one common time grid (``p``, ``vel`` (V, T, 3), all finite): a lower
+    bound of ``_pair_min`` of vehicle a with each of a+1.. (each Hermite curve lies within
+    |r1 - r0| / 2 + 4/27 dt (|v0| + |v1|) of the nearer end of its interval)."""
+    r, v = p[a] - p[a + 1:], vel[a] - vel[a + 1:]  # (V', T, 3)
+    dist = np.sqrt(np.einsum("vtk,vtk->vt", r, r))
+    if len(t) < 2:
+        return dist.min(axis=1)
+    dr = r[:, 1:] - r[:, :-1]
+    speed = np.sqrt(np.einsum("vtk,vtk->vt", v, v))
+    reach = 0.5 * np.sqrt(np.einsum("vtk,vtk->vt", dr, dr)) + (4.0 / 27.0) * np.diff(t) * (speed[:, 1:] + speed[:, :-1])
+    return (np.minimum(dist[:, 1:], dist[:, :-1]) - reach).min(axis=1) - 1e-9
+
+
 def min_separation(log: RunLog) -> dict[str, Any]:
     """The smallest distance between any two vehicles of the log, with the pair and the time.
 
@@ -101,25 +133,32 @@ def min_separation(log: RunLog) -> dict[str, Any]:
     sample apart) each relative position is the cubic Hermite curve through the logged
     positions and velocities, evaluated at ``_SUBSTEPS`` points, so a close pass between
     samples is not missed. All three keys are None for a log with fewer than two vehicles.
+    When every vehicle has a row at every time (the usual log), a pair whose lower bound
+    (``_lower_bounds``) is no closer than the best so far is not evaluated: the same result,
+    in O(N) Python steps instead of O(N^2) for a big swarm.
     """
     ids = sorted(log.vehicles)
     out: dict[str, Any] = {"min_separation_m": None, "min_separation_pair": None, "min_separation_t_s": None}
     value = math.inf
     cols = {i: log.vehicles[i] for i in ids}
+    grid = None
+    if ids:
+        t0 = np.round(cols[ids[0]]["t_s"], 6)
+        keys = ("x_m", "y_m", "z_m", "vx_m_s", "vy_m_s", "vz_m_s")
+        if len(np.unique(t0)) == len(t0) and all(np.array_equal(np.round(cols[i]["t_s"], 6), t0) for i in ids):
+            stack = np.array([[cols[i][c] for c in keys] for i in ids]).transpose(0, 2, 1)  # (V, T, 6)
+            order = np.argsort(t0)
+            if np.isfinite(stack).all():
+                grid = (t0[order], stack[:, order, :3], stack[:, order, 3:])
     for k, a in enumerate(ids):
-        for b in ids[k + 1:]:
-            ta, tb = np.round(cols[a]["t_s"], 6), np.round(cols[b]["t_s"], 6)
-            t, ia, ib = np.intersect1d(ta, tb, return_indices=True)
-            if len(t) == 0:
+        bounds = _lower_bounds(*grid, k) if grid is not None else None
+        for m, b in enumerate(ids[k + 1:]):
+            if bounds is not None and bounds[m] >= value:
                 continue
-            r = np.column_stack([cols[a][c][ia] - cols[b][c][ib] for c in ("x_m", "y_m", "z_m")])
-            v = np.column_stack([cols[a][c][ia] - cols[b][c][ib] for c in ("vx_m_s", "vy_m_s", "vz_m_s")])
-            if not (np.isfinite(r).all() and np.isfinite(v).all()):
-                keep = np.isfinite(r).all(axis=1) & np.isfinite(v).all(axis=1)
-                t, r, v = t[keep], r[keep], v[keep]
-                if len(t) == 0:
-                    continue
-            dist, when = _pair_min(t, r, v)
+            rows = _pair_rows(cols, a, b)
+            if rows is None:
+                continue
+            dist, when = _pair_min(*rows)
             if dist < value:
                 value = dist
                 out = {"min_separation_m": round(dist, 4), "min_separation_pair": [a, b],
