@@ -139,8 +139,14 @@ def euler_to_quat(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarr
 
 
 def quat_to_euler(q: Sequence[float] | np.ndarray) -> tuple[float, float, float]:
-    """ZYX Euler angles (roll, pitch, yaw) of a quaternion (w, x, y, z)."""
-    return matrix_to_euler(quat_to_matrix(q))
+    """ZYX Euler angles (roll, pitch, yaw) of a quaternion (w, x, y, z): matrix_to_euler of
+    quat_to_matrix, on the five matrix entries it reads (no matrix built: every telemetry
+    sample of a big swarm comes through here)."""
+    w, x, y, z = (float(c) for c in q)
+    pitch = math.asin(max(-1.0, min(1.0, -(2 * (x * z - w * y)))))
+    roll = math.atan2(2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
+    yaw = math.atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
+    return roll, pitch, yaw
 
 
 def quat_multiply(a: Sequence[float] | np.ndarray, b: Sequence[float] | np.ndarray) -> np.ndarray:
@@ -155,14 +161,27 @@ def quat_multiply(a: Sequence[float] | np.ndarray, b: Sequence[float] | np.ndarr
     ])
 
 
+def _swap_frames(q: Sequence[float] | np.ndarray) -> np.ndarray:
+    """q_a * q * q_b, with q_a (180 deg about (1, 1, 0)/sqrt 2) = T_NED_ENU and q_b (180 deg
+    about x) = T_FLU_FRD: the same map both ways (each is its own inverse), normalised, w >= 0."""
+    w, x, y, z = (float(c) for c in q)
+    qs = (w + z, x + y, x - y, w - z)  # (times -1/sqrt 2, which the normalisation takes out)
+    n = math.sqrt(qs[0] * qs[0] + qs[1] * qs[1] + qs[2] * qs[2] + qs[3] * qs[3])
+    if not math.isfinite(n) or n < 1e-9:
+        raise ValueError(f"not a usable quaternion: {q!r}")
+    if qs[0] < 0.0:
+        n = -n
+    return np.array([qs[0] / n, qs[1] / n, qs[2] / n, qs[3] / n])
+
+
 def quat_enu_flu_to_ned_frd(q_enu_flu: Sequence[float] | np.ndarray) -> np.ndarray:
     """Body-to-world attitude from ENU/FLU (inside) to NED/FRD (MAVLink)."""
-    return matrix_to_quat(T_NED_ENU @ quat_to_matrix(q_enu_flu) @ T_FLU_FRD)
+    return _swap_frames(q_enu_flu)
 
 
 def quat_ned_frd_to_enu_flu(q_ned_frd: Sequence[float] | np.ndarray) -> np.ndarray:
     """Body-to-world attitude from NED/FRD (MAVLink) to ENU/FLU (inside)."""
-    return matrix_to_quat(T_NED_ENU @ quat_to_matrix(quat_normalize(q_ned_frd)) @ T_FLU_FRD)
+    return _swap_frames(q_ned_frd)
 
 
 def yaw_enu_to_ned(yaw_enu_rad: float) -> float:

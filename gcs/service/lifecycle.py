@@ -266,8 +266,7 @@ def _lockstep_sample(svc: FormationService, link: MavlinkLink, after_s: float) -
     waiting for its own timed setpoint: the sample asked for was lost on the way
     (``--link-loss``), so its latest is taken (predicted further, as a late one is) instead of
     the two waiting for each other for ever."""
-    snap = link.telemetry()
-    stamp, still_since = (snap.t_sim_s if snap is not None else -math.inf), time.monotonic()
+    stamp, still_since = link.telemetry_stamp_s, time.monotonic()
     while True:
         try:
             return link.wait_telemetry_after(after_s, 0.1)
@@ -276,12 +275,13 @@ def _lockstep_sample(svc: FormationService, link: MavlinkLink, after_s: float) -
                 raise Stopped from None
         if (why := svc.gone_why(link.sysid)) is not None:  # its process exited: not waited for
             raise LinkLost(f"vehicle {link.sysid}: {why}")
-        snap, now = link.telemetry(), time.monotonic()
-        if snap is None:
+        now_stamp, now = link.telemetry_stamp_s, time.monotonic()
+        if now_stamp == -math.inf:
             continue
-        if snap.t_sim_s != stamp:
-            stamp, still_since = snap.t_sim_s, now
-        elif now - still_since > LOCKSTEP_SAMPLE_WAIT_WALL_S and link.last_rx_wall_s > still_since:
+        if now_stamp != stamp:
+            stamp, still_since = now_stamp, now
+        elif (now - still_since > LOCKSTEP_SAMPLE_WAIT_WALL_S and link.last_rx_wall_s > still_since
+              and (snap := link.telemetry()) is not None):
             svc.timing.late_samples += 1
             return snap
 

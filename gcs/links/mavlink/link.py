@@ -204,6 +204,12 @@ class MavlinkLink(RequestProtocol):
             return self._telemetry.snapshot()
 
     @property
+    def telemetry_stamp_s(self) -> float:
+        """The vehicle's sim time of the latest snapshot (-inf before one); no snapshot built."""
+        with self._cond:
+            return self._telemetry.t_sim_s
+
+    @property
     def armed(self) -> bool | None:
         """Armed, as the vehicle's last HEARTBEAT says (None before one); cheaper than a snapshot."""
         with self._cond:
