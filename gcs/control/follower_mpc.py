@@ -45,7 +45,7 @@ from gcs.control.follower_model import (
     state_size,
 )
 from gcs.control.info import InfoPattern
-from gcs.control.separation import SeparationConfig, default_d_safe_m, separation_rows
+from gcs.control.separation import SeparationConfig, SeparationRows, default_d_safe_m
 from vehicles.params import QuadParams
 from vehicles.qp_backends import QpBackend, QpSettings, QpSolution, QpStatus, make_dense_solver
 from vehicles.translational import AccelBox, feasible_accel_box
@@ -381,6 +381,9 @@ class FollowerMpc:
             config.backend, self._hessian(), q0, self._amat[:4 * n], self._lb, self._ub, lower[:4 * n],
             upper[:4 * n], settings)
         self._data.bind_bounds(self._solver.row_lower, self._solver.row_upper)  # written in place
+        # The separation rows go straight into A's block and the back-end's row bounds.
+        self._sep_rows = SeparationRows(self._su3, self._d_safe, sep, self._amat[4 * n:],
+                                        self._solver.row_lower[4 * n:], cache_dir) if self._n_sep else None
         self._rows_active = False  # the separation block of A holds rows
         self._maps: dict[tuple[int, int], np.ndarray] = {}  # (age, plan rows) -> path map, live config's
         self._last_plan: np.ndarray | None = None
@@ -619,9 +622,10 @@ class FollowerMpc:
                                  used, x0, self._mfull)
 
     def _near_others(self, others: Mapping[int, NeighbourData] | OtherPaths | None,
-                     now_s: float | None) -> OtherPaths | None:
+                     now_s: float | None) -> tuple[OtherPaths, np.ndarray] | None:
         """The vehicles of ``others`` (not neighbours) whose paths come within reach, nearest
-        first, at most ``max_vehicles`` of them; None if none."""
+        first, at most ``max_vehicles`` of them, with their smallest squared distance to the
+        linearisation path over h = 1..N; None if none."""
         if not others:
             return None
         if not isinstance(others, OtherPaths):
@@ -640,33 +644,29 @@ class FollowerMpc:
         if not idx.size:
             return None
         idx = idx[np.argsort(d2[idx], kind="stable")[:self.config.separation.max_vehicles]]
-        return OtherPaths(others.ids[idx], others.paths[idx], others.spec)
+        return OtherPaths(others.ids[idx], others.paths[idx], others.spec), d2[idx]
 
-    def _separation(self, count: int, near_others: OtherPaths | None,
+    def _separation(self, count: int, near_others: tuple[OtherPaths, np.ndarray] | None,
                     cooperative: Collection[int]) -> tuple[tuple[int, ...], np.ndarray | None]:
         """Fill the separation rows when a vehicle is in range (the first ``count``
         neighbours' slots, ``near_others``); returns the vehicles used and the new A (None:
         unchanged)."""
-        d, n, sep = self._data, self._built.horizon, self.config.separation
-        rows = None
-        if d.scalars[1] < self._reach2 or near_others is not None:
+        d, n = self._data, self._built.horizon
+        used: tuple[int, ...] = ()
+        if (d.scalars[1] < self._reach2 or near_others is not None) and self._sep_rows is not None:
             ids = self._neighbour_ids[:count]
-            all_paths = list(d.paths[:count].reshape(count, n + 1, 3))
+            paths = list(d.paths[:count].reshape(count, n + 1, 3))
+            d2 = list(d.d2[:count])
             if near_others is not None:
-                ids = ids + [int(j) for j in near_others.ids]
-                all_paths += list(near_others.paths)
-            rows, lower, used = separation_rows(d.p_lin, all_paths, np.array([0.5 if j in cooperative else 1.0
-                                                                             for j in ids]),
-                                                self._su3, d.p_free, self._d_safe, sep)
-            if not used:
-                rows = None
-        if rows is None and not self._rows_active:
+                ids = ids + [int(j) for j in near_others[0].ids]
+                paths += list(near_others[0].paths)
+                d2 += list(near_others[1])
+            chosen = self._sep_rows(d.p_lin, paths, np.array(d2), [0.5 if j in cooperative else 1.0 for j in ids],
+                                    d.p_free)  # (writes A's block and the rows' bounds)
+            used = tuple(ids[i] for i in chosen)
+        if not used and not self._rows_active:
             return (), None
-        block = self._amat[4 * n:]
-        block[:, :-1] = 0.0
-        self._rows_active = rows is not None
-        if rows is None:
-            return (), self._amat
-        block[:rows.shape[0], :-1] = rows
-        d.lower[4 * n:4 * n + rows.shape[0]] = lower
-        return tuple(ids[i] for i in used), self._amat
+        if not used:
+            self._amat[4 * n:, :-1] = 0.0
+        self._rows_active = bool(used)
+        return used, self._amat

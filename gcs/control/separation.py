@@ -27,11 +27,15 @@ the hard constraint can be met. Details: ``docs/follower-control.md``.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
+import casadi as cs
 import numpy as np
 
-__all__ = ["SeparationConfig", "default_d_safe_m", "separation_rows"]
+from vehicles.compiled import BufferCall, compiled_cached
+
+__all__ = ["SeparationConfig", "default_d_safe_m", "separation_rows", "SeparationRows"]
 
 _SAFE_ARM_LENGTHS = 4.0
 
@@ -70,6 +74,91 @@ class SeparationConfig:
             raise ValueError(f"SeparationConfig.max_vehicles must be an int >= 1, got {self.max_vehicles!r}")
 
 
+def _rows_function(n: int, k: int, name: str) -> cs.Function:
+    """The rows of :func:`separation_rows` for k chosen vehicles, with the slack's column:
+    (p_lin, paths, share, active, p_free, su_t, par) -> (block, lower). ``paths`` column j
+    is vehicle j's (N+1, 3) path (a C-ordered (k, 3N+3) array), ``su_t`` Su transposed
+    (what a C-ordered Su (3N, 3N) reads as), ``par`` = [d_safe, cos, sin] of keep-right;
+    ``block`` is the (2kN, 3N+1) rows transposed (C-ordered rows), inactive vehicles' rows
+    0 but for the slack with lower bound -1e30."""
+    n3 = 3 * n
+    p_lin = cs.SX.sym("p_lin", n3 + 3)
+    paths = cs.SX.sym("paths", n3 + 3, k)
+    share, active = cs.SX.sym("share", k), cs.SX.sym("active", k)
+    p_free = cs.SX.sym("p_free", n3)
+    su_t = cs.SX.sym("su_t", n3, n3)
+    par = cs.SX.sym("par", 3)
+    d_safe, c, s = par[0], par[1], par[2]
+    cols, lows = [], []
+    for j in range(k):
+        rot = []
+        for h in range(n + 1):
+            d = [p_lin[3 * h + i] - paths[3 * h + i, j] for i in range(3)]
+            norm = cs.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+            tiny = norm < 1e-6  # on top of each other: separate along +x (any unit vector is safe)
+            nx, ny, nz = (cs.if_else(tiny, 1.0, d[0] / norm), cs.if_else(tiny, 0.0, d[1] / norm),
+                          cs.if_else(tiny, 0.0, d[2] / norm))
+            rot.append((c * nx - s * ny, s * nx + c * ny, nz))
+        for first in (True, False):  # stage h with n_h, then with n_{h-1}
+            for h in range(1, n + 1):
+                nr = rot[h] if first else rot[h - 1]
+                row = nr[0] * su_t[:, 3 * (h - 1)] + nr[1] * su_t[:, 3 * (h - 1) + 1] + nr[2] * su_t[:, 3 * (h - 1) + 2]
+                cols.append(cs.vertcat(active[j] * row, 1.0))
+                pj = [paths[3 * h + i, j] for i in range(3)]
+                gap = [pj[i] + (1.0 - share[j]) * (p_lin[3 * h + i] - pj[i]) - p_free[3 * (h - 1) + i]
+                       for i in range(3)]
+                bound = share[j] * d_safe + nr[0] * gap[0] + nr[1] * gap[1] + nr[2] * gap[2]
+                lows.append(cs.if_else(active[j] > 0.5, bound, -1e30))
+    return cs.Function(name, [p_lin, paths, share, active, p_free, su_t, par],
+                       [cs.horzcat(*cols), cs.vertcat(*lows)],
+                       ["p_lin", "paths", "share", "active", "p_free", "su_t", "par"], ["block", "lower"])
+
+
+class SeparationRows:
+    """:func:`separation_rows` of one follower's QP, compiled (:mod:`vehicles.compiled`) and
+    written straight into the QP's arrays: ``block`` (2 K N, 3N + 1), the separation rows of
+    A with the slack's column, and ``lower``, their lower bounds (K = ``max_vehicles``)."""
+
+    def __init__(self, su3: np.ndarray, d_safe_m: float, config: SeparationConfig, block: np.ndarray,
+                 lower: np.ndarray, cache_dir: str | None = None) -> None:
+        n, nu = su3.shape[0], su3.shape[2]
+        k = config.max_vehicles
+        if nu != 3 * n or block.shape != (2 * k * n, nu + 1) or lower.shape != (2 * k * n,):
+            raise ValueError(f"SeparationRows: su3 {su3.shape}, block {block.shape}, lower {lower.shape} do not fit")
+        name = f"separation_rows_n{n}_k{k}"
+        fn, self.compiled = compiled_cached(name, (n, k), lambda: _rows_function(n, k, name),
+                                            packages=("gcs.control.separation",), cache_dir=cache_dir)
+        self._call = BufferCall(fn)
+        self._call.bind_res(0, block.reshape(-1))
+        self._call.bind_res(1, lower)
+        self._n, self._k, self.config = n, k, config
+        self._reach2 = (d_safe_m + config.range_m) ** 2
+        a = self._call.args
+        a[5][:] = su3.reshape(3 * n, 3 * n).ravel()  # C-ordered Su: read as Su' (column-major)
+        a[6][:] = (d_safe_m, math.cos(config.keep_right_rad), math.sin(config.keep_right_rad))
+        self._paths = a[1].reshape(k, 3 * n + 3)
+
+    def __call__(self, p_lin: np.ndarray, paths: np.ndarray | list[np.ndarray], d2: np.ndarray,
+                 share: Sequence[float] | np.ndarray, p_free: np.ndarray) -> list[int]:
+        """Fill the rows for the nearest vehicles of ``paths`` in range (each (N+1, 3); ``d2``
+        their smallest squared distance to ``p_lin`` over h = 1..N, ``share`` their part of
+        the separation); returns which of them were used (none: nothing written)."""
+        near = np.flatnonzero(np.asarray(d2) < self._reach2)
+        if near.size == 0:
+            return []
+        used = [int(i) for i in near[np.argsort(np.asarray(d2)[near], kind="stable")][:self._k]]
+        a = self._call.args
+        a[0][:] = p_lin.reshape(-1)
+        for slot, i in enumerate(used):
+            self._paths[slot] = np.asarray(paths[i]).reshape(-1)
+            a[2][slot] = share[i]
+        a[3][:] = 0.0
+        a[3][:len(used)] = 1.0
+        a[4][:] = p_free.reshape(-1)
+        self._call.trigger()
+        return used
+
+
 def separation_rows(p_lin: np.ndarray, others: np.ndarray | list[np.ndarray], share: np.ndarray, su3: np.ndarray,
                     p_free: np.ndarray, d_safe_m: float,
                     config: SeparationConfig) -> tuple[np.ndarray, np.ndarray, list[int]]:
@@ -82,37 +171,15 @@ def separation_rows(p_lin: np.ndarray, others: np.ndarray | list[np.ndarray], sh
     positions with U = 0. Every stage h = 1..N gets two rows, with the normal of h and of
     h - 1, so both ends of each interval lie in one half-space (and so does the straight
     segment between them). Returns (rows (2 K N, 3N), lower bounds, which of ``others``
-    were used), K <= ``config.max_vehicles``.
+    were used), K <= ``config.max_vehicles``. (A follower's QP uses :class:`SeparationRows`,
+    which this wraps, on its own arrays.)
     """
-    reach = d_safe_m + config.range_m
-    paths = np.asarray(others)  # (V, N+1, 3)
-    d_all = p_lin - paths
-    d2 = np.einsum("vhk,vhk->vh", d_all, d_all)
-    closest = d2[:, 1:].min(axis=1)
-    near = np.flatnonzero(closest < reach * reach)
-    if near.size == 0:
-        return np.zeros((0, su3.shape[2])), np.zeros(0), []
-    used = near[np.argsort(closest[near], kind="stable")][:config.max_vehicles]
-    d, norm = d_all[used], np.sqrt(d2[used])  # (K, N+1, 3), (K, N+1)
-    tiny = norm < 1e-6
-    if tiny.any():  # on top of each other: separate along +x (any unit vector is safe)
-        d[tiny] = (1.0, 0.0, 0.0)
-        norm[tiny] = 1.0
-    nrm = d / norm[..., None]
-    c, s = math.cos(config.keep_right_rad), math.sin(config.keep_right_rad)
-    rot = np.empty_like(nrm)
-    rot[..., 0] = c * nrm[..., 0] - s * nrm[..., 1]
-    rot[..., 1] = s * nrm[..., 0] + c * nrm[..., 1]
-    rot[..., 2] = nrm[..., 2]
-    sh = np.asarray(share, float)[used][:, None, None]
-    pj = paths[used, 1:]
-    gap = pj + (1.0 - sh) * (p_lin[None, 1:] - pj) - p_free[None]  # the kept-from point minus p_free (K, N, 3)
-    k, n = len(used), su3.shape[0]
-    rows = np.empty((k, 2 * n, su3.shape[2]))  # stage h with n_h (first N), then with n_{h-1}
-    np.einsum("khc,hcu->khu", rot[:, 1:], su3, out=rows[:, :n])
-    np.einsum("khc,hcu->khu", rot[:, :-1], su3, out=rows[:, n:])
-    lower = np.empty((k, 2 * n))
-    np.einsum("khc,khc->kh", rot[:, 1:], gap, out=lower[:, :n])
-    np.einsum("khc,khc->kh", rot[:, :-1], gap, out=lower[:, n:])
-    lower += sh[:, :, 0] * d_safe_m
-    return rows.reshape(-1, su3.shape[2]), lower.ravel(), [int(i) for i in used]
+    n = su3.shape[0]
+    paths = np.asarray(others, dtype=float).reshape(-1, n + 1, 3)
+    gap = paths[:, 1:] - p_lin[1:]
+    d2 = np.einsum("vhk,vhk->vh", gap, gap).min(axis=1)
+    block = np.zeros((2 * config.max_vehicles * n, su3.shape[2] + 1))
+    lower = np.zeros(2 * config.max_vehicles * n)
+    used = SeparationRows(su3, d_safe_m, config, block, lower)(p_lin, paths, d2, share, p_free)
+    m = 2 * n * len(used)
+    return block[:m, :-1].copy(), lower[:m].copy(), used
