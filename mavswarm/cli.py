@@ -243,9 +243,9 @@ def _add_follower_flags(p: argparse.ArgumentParser, live: bool = False) -> None:
                         "loop's lag; paper is the double integrator of eq. (6)")
     p.add_argument("--follower-qp", choices=["daqp", "osqp"], default="daqp",
                    help="the QP back-end of P2/P3 (default daqp)")
-    if not live:
-        p.add_argument("--no-avoidance", action="store_true",
-                       help="drop the followers' minimum-separation constraints (the paper has none)")
+    p.add_argument("--no-avoidance", action="store_true",
+                   help="drop the followers' minimum-separation constraints (the paper has none)"
+                        + ("; live, nothing keeps the vehicles apart" if live else ""))
 
 
 def _add_simulate(sub: argparse._SubParsersAction) -> None:

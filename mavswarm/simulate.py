@@ -23,8 +23,8 @@ log = logging.getLogger(__name__)
 
 
 def follower_config_from_args(args: argparse.Namespace, scenario: Scenario) -> FollowerMpcConfig:
-    """P2/P3's settings from ``--follower-formulation``, ``--follower-qp`` (and, for
-    ``simulate``, ``--no-avoidance``), with the scenario's d_safe."""
+    """P2/P3's settings from ``--follower-formulation``, ``--follower-qp`` and
+    ``--no-avoidance``, with the scenario's d_safe."""
     return FollowerMpcConfig(
         formulation=FollowerFormulation(getattr(args, "follower_formulation", "lag-aware")),
         backend=QpBackend(getattr(args, "follower_qp", "daqp")),
