@@ -139,8 +139,13 @@ class ControlPanel:
         with gui.add_folder("Formation"):
             self._follower = gui.add_dropdown("Follower", ("-",), initial_value="-")
             self._follower.on_update(lambda _: self._fill_offset())
-            self._off = [gui.add_number(f"Offset {a} (m)", initial_value=0.0, step=0.01)
-                         for a in ("east", "north", "up")]
+            # One vector input, not three numbers: Viser's client sends every edit and click
+            # through one 50 ms throttle that holds only the newest pending message, so an
+            # edit followed inside the window by another element's message is never sent
+            # (three number inputs typed in quick succession lost the middle one). Every edit
+            # of the vector carries all three components: the last one sent is what it shows.
+            self._off = gui.add_vector3("Offset (m)", initial_value=(0.0, 0.0, 0.0), step=0.01,
+                                        hint="d_i: east, north, up (metres)")
             self._button("Apply offset", self._offset_command)
             self.drag = gui.add_checkbox("Drag target slots", initial_value=False,
                                          hint="show a gizmo on each follower's slot; "
@@ -212,15 +217,15 @@ class ControlPanel:
         sel = self._follower.value
         if not sel.isdigit():
             raise ValueError("choose a follower first")
-        off = tuple(float(n.value) for n in self._off)
-        return Command.set_offset(int(sel), (off[0], off[1], off[2]))
+        e, n, u = (float(v) for v in self._off.value)
+        return Command.set_offset(int(sel), (e, n, u))
 
     def _fill_offset(self) -> None:
         sel = self._follower.value
         off = self.offset_estimate(int(sel)) if sel.isdigit() else None
         if off is not None:
-            for n, v in zip(self._off, off):
-                n.value = round(float(v), 3)  # type: ignore[misc]
+            e, n, u = (round(float(v), 3) for v in off)
+            self._off.value = (e, n, u)  # type: ignore[misc]
 
     def offset_estimate(self, sysid: int) -> np.ndarray | None:
         """d_i: the service's (its status), else as telemetry shows it: the follower's
@@ -236,8 +241,8 @@ class ControlPanel:
 
     def send_offset(self, sysid: int, offset_enu_m: tuple[float, float, float], client: Any) -> None:
         """Called when a slot gizmo is released."""
-        for n, v in zip(self._off, offset_enu_m):
-            n.value = float(v)  # type: ignore[misc]
+        e, n, u = (float(v) for v in offset_enu_m)
+        self._off.value = (e, n, u)  # type: ignore[misc]
         self._send(lambda: Command.set_offset(sysid, offset_enu_m), client)
 
     def _send(self, make: Callable[[], Command], client: Any) -> bool:
@@ -282,12 +287,9 @@ class ControlPanel:
         self._latest = telem
         followers = tuple(str(s) for s in sorted(telem) if telem[s].role is Role.FOLLOWER)
         if followers and tuple(self._follower.options) != followers:
-            was = self._follower.value
-            keep = was if was in followers else followers[0]
+            # Viser keeps the chosen follower if it is still listed (what the user typed for
+            # it stays), else chooses the first, whose on_update fills in its offset
             self._follower.options = followers
-            self._follower.value = keep  # type: ignore[misc]
-            if keep != was:  # the same follower chosen: what the user typed for it stays
-                self._fill_offset()
         n_lead = sum(m.role is Role.LEADER for m in telem.values())
         self._summary.content = (f"**Service:** {'alive' if service_alive else 'not seen'} | "
                                  f"**vehicles:** {len(telem)} ({n_lead} leader, "

@@ -123,10 +123,22 @@ def choose(page, label, option):
     page.get_by_role("option", name=option, exact=True).click()
 
 
-def set_number(page, label, value):
-    box = page.get_by_label(label, exact=True)
-    box.fill(str(value))
-    box.press("Enter")
+def vector_boxes(page, label):
+    """The inputs of the vector input labelled ``label`` (the label names only the first)."""
+    first = page.get_by_label(label, exact=True)
+    return first.locator("xpath=ancestor::div[count(.//input) > 1][1]").locator("input")
+
+
+def set_vector(page, label, values):
+    """Type each component of the vector input labelled ``label`` (fill + Enter)."""
+    boxes = vector_boxes(page, label)
+    for i, value in enumerate(values):
+        boxes.nth(i).fill(str(value))
+        boxes.nth(i).press("Enter")
+
+
+def vector_shown(page, label):
+    return tuple(b.input_value() for b in vector_boxes(page, label).all())
 
 
 def test_page_shows_every_vehicle(viewer_url, browser):
@@ -165,31 +177,16 @@ def test_buttons_send_commands_and_state_follows(viewer_url, browser, swarm):
     assert swarm.mode is WireMode.LAND
 
 
-@pytest.mark.xfail(reason="open: in 2 of 3 full-suite runs today Apply offset sent the filled-in north offset "
-                   "(-1.5) while the page showed the typed 1.25 (east and up arrived); it passes run alone. "
-                   "The server-side value is overwritten or the client's update is not sent; cause not found",
-                   strict=False)
 def test_offset_panel_sends_set_offset(viewer_url, browser, swarm):
     page = open_page(browser, viewer_url)
     choose(page, "Follower", "3")
-    # the panel fills in follower 3's current offset (the fixture's V: -1.5, -1.5, 0); type after it
-    north = page.get_by_label("Offset north (m)", exact=True)
-    assert poll_until(lambda: north.input_value() == "-1.5", DEADLINE_S), north.input_value()
-    time.sleep(1.0)  # the fill runs on the server's thread pool: let every write of it land before typing
-    typed = {"Offset east (m)": "-2.5", "Offset north (m)": "1.25", "Offset up (m)": "0.5"}
-
-    def shown() -> bool:
-        return all(page.get_by_label(k, exact=True).input_value() == v for k, v in typed.items())
-
-    # a fill still on its way from the server may overwrite a field typed just before it lands:
-    # type again until all three show what was typed
-    for _ in range(3):
-        for label, value in typed.items():
-            set_number(page, label, value)
-        time.sleep(0.5)
-        if shown():
-            break
-    assert shown()
+    # the panel fills in follower 3's current offset (the fixture's V: -1.5, -1.5, 0) in one write
+    assert poll_until(lambda: vector_shown(page, "Offset (m)") == ("-1.5", "-1.5", "0"), DEADLINE_S), \
+        vector_shown(page, "Offset (m)")
+    # typed at machine speed, well inside the client's 50 ms send throttle: every component
+    # must still arrive (three separate number inputs lost the middle one)
+    set_vector(page, "Offset (m)", ("-2.5", "1.25", "0.5"))
+    assert vector_shown(page, "Offset (m)") == ("-2.5", "1.25", "0.5")
     page.get_by_role("button", name="Apply offset").click()
     cmd = wait_for(swarm, CommandCode.SET_OFFSET)
     assert cmd.target_sysid == 3
@@ -199,7 +196,7 @@ def test_offset_panel_sends_set_offset(viewer_url, browser, swarm):
 
 def test_refused_request_shows_its_reason(viewer_url, browser, swarm):
     page = open_page(browser, viewer_url)
-    set_number(page, "Offset east (m)", 50)
+    set_vector(page, "Offset (m)", (50,))
     page.get_by_role("button", name="Apply offset").click()
     wait_for(swarm, CommandCode.SET_OFFSET)
     page.get_by_text("SET_OFFSET refused").first.wait_for()

@@ -128,7 +128,7 @@ def test_panel_controls_act_on_the_demo_service(demo, demo_viewer_url, browser):
     from gcs.links.wire import WireMode
     from gcs.links.wire.status import ServicePhase
     from gcs.links.zenoh.bus import poll_until
-    from tests.browser.test_viewer import set_number
+    from tests.browser.test_viewer import set_vector
 
     bus = _service_bus(demo)
     try:
@@ -161,9 +161,7 @@ def test_panel_controls_act_on_the_demo_service(demo, demo_viewer_url, browser):
         assert bus.latest_service_status().slot(2) != pytest.approx(new_d)
         page.get_by_label("Follower", exact=True).click()
         page.get_by_role("option", name="2", exact=True).click()
-        set_number(page, "Offset east (m)", new_d[0])
-        set_number(page, "Offset north (m)", new_d[1])
-        set_number(page, "Offset up (m)", new_d[2])
+        set_vector(page, "Offset (m)", new_d)
         page.get_by_role("button", name="Apply offset").click()
         assert poll_until(lambda: bus.latest_service_status().slot(2) == pytest.approx(new_d),
                           DEADLINE_S, 0.05), f"slot(2) stayed {bus.latest_service_status().slot(2)}"
