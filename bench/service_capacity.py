@@ -25,7 +25,7 @@ Stepping stops after the first N that is not (``--keep-going`` not).
 The machine may be shared: the load average is printed with every row.
 
     .venv/bin/python bench/service_capacity.py [--ns 3 6 11] [--duration 20] [--json FILE]
-    .venv/bin/python bench/service_capacity.py --scale [--duration 30] [--json FILE]
+    .venv/bin/python bench/service_capacity.py --scale [--duration 30] [--no-avoidance] [--json FILE]
 
 ``--scale`` prints issue 11's table (N = 10 ... 250 vehicles, a grid on the line): the
 real-time factor (min / median over the vehicles), CPU per vehicle (the vehicle hosts' and
@@ -50,12 +50,14 @@ REPO = Path(__file__).resolve().parents[1]
 T_S = 0.3
 
 
-def run_one(n: int, duration_s: float, scenario: str, info: str, out: Path, shape: str = "v") -> dict:
+def run_one(n: int, duration_s: float, scenario: str, info: str, out: Path, shape: str = "v",
+            avoidance: bool = True) -> dict:
     """One demo run with N vehicles; its figures (a dict, JSON-ready)."""
     log_dir = out / f"n{n}"
     cmd = [sys.executable, "-m", "mavswarm", "demo", "--headless", f"--scenario={scenario}",
            f"--followers={n - 1}", f"--shape={shape}", f"--info={info}", "--speedup=1", f"--duration={duration_s}",
            f"--base-port={free_base_port(n)}", f"--log-dir={log_dir}", "--log-level=WARNING", "--no-figures"]
+    cmd += [] if avoidance else ["--no-avoidance"]
     load0 = os.getloadavg()[0]
     t0 = time.monotonic()
     with open(out / f"n{n}.log", "wb") as f:
@@ -78,7 +80,7 @@ def run_one(n: int, duration_s: float, scenario: str, info: str, out: Path, shap
                     "real_time_factor": m.get("real_time_factor"), "cpu": m.get("cpu")})
         return row
     ttf = [f["time_to_formation_s"] for f in fol]
-    off = offline_metrics(n, duration_s, scenario, info, out, shape)
+    off = offline_metrics(n, duration_s, scenario, info, out, shape, avoidance)
     live_t = {1: m["leader"]["time_to_track_s"], **{f["sysid"]: f["time_to_formation_s"] for f in fol}}
     off_t = {1: off["leader"]["time_to_track_s"], **{f["sysid"]: f["time_to_formation_s"] for f in off["followers"]}}
     diffs = [abs(live_t[k] - off_t[k]) for k in live_t if live_t[k] is not None and off_t.get(k) is not None]
@@ -107,15 +109,19 @@ def run_one(n: int, duration_s: float, scenario: str, info: str, out: Path, shap
     return row
 
 
-def offline_metrics(n: int, duration_s: float, scenario: str, info: str, out: Path, shape: str = "v") -> dict:
+def offline_metrics(n: int, duration_s: float, scenario: str, info: str, out: Path, shape: str = "v",
+                    avoidance: bool = True) -> dict:
     """``mavswarm simulate`` of the demo's scenario (N - 1 followers, same duration)."""
+    from gcs.control.follower_mpc import FollowerMpcConfig, SeparationConfig
     from gcs.control.info import InfoPattern
     from gcs.control.shapes import FormationShape
     from sitl.offline import OfflineConfig, simulate_to_dir
     from sitl.scenarios import builtin_scenario
 
     sc = builtin_scenario(scenario).with_followers(n - 1, shape=FormationShape(shape))
-    return simulate_to_dir(OfflineConfig(sc, InfoPattern(info), duration_s), out / f"offline-n{n}", figures=False)
+    follower = FollowerMpcConfig(separation=SeparationConfig(enabled=avoidance, d_safe_m=sc.d_safe_m))
+    return simulate_to_dir(OfflineConfig(sc, InfoPattern(info), duration_s, follower=follower), out / f"offline-n{n}",
+                           figures=False)
 
 
 def _fmt(v, nd=1):
@@ -132,6 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scale", action="store_true",
                     help="issue 11's table: N = 10 25 50 100 150 250 on the line in a grid, every N "
                          "(--keep-going), with the real-time factor and CPU columns")
+    ap.add_argument("--no-avoidance", action="store_true", help="fly (and simulate) without the separation constraints")
     ap.add_argument("--keep-going", action="store_true", help="do not stop after the first N that fails")
     ap.add_argument("--out", type=Path, default=None, help="keep the run logs here (default: a temp dir)")
     ap.add_argument("--json", type=Path, default=None, help="write all rows to this file")
@@ -154,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     print(" N  rc  late med/p95/max ms  >0.1T  >T   transport med/p95 ms  lead err  worst err  formed  worst ttf  dttf"
           "  load")
     for n in args.ns:
-        r = run_one(n, args.duration, args.scenario, args.info, out, args.shape)
+        r = run_one(n, args.duration, args.scenario, args.info, out, args.shape, not args.no_avoidance)
         rows.append(r)
         if "error" in r:
             print(f"{n:2d}  {r['rc']}  {r['error']}", flush=True)
@@ -189,7 +196,7 @@ def scale_table(args: argparse.Namespace) -> int:
     print("|---|---|---|---|---|---|---|---|")
     rows = []
     for n in args.ns:
-        r = run_one(n, args.duration, args.scenario, args.info, out, args.shape)
+        r = run_one(n, args.duration, args.scenario, args.info, out, args.shape, not args.no_avoidance)
         rows.append(r)
         if "error" in r:
             print(f"| {n} | {r['error']} (rc {r['rc']}) | | | | | | {r['load_before']} -> {r['load_after']} |",
