@@ -123,7 +123,7 @@ class FollowerAgent:
         """``cooperative``: the vehicles that avoid this one too (the other followers): each
         takes half of a separation; any other vehicle (the leader) is avoided in full."""
         self.sysid, self.params = sysid, params
-        self.mpc = FollowerMpc(params, offsets, config)
+        self.mpc = FollowerMpc(params, offsets, config, sysid=sysid)
         self.config = config
         self.cooperative = frozenset(int(j) for j in cooperative) - {sysid}
         self._thrust_n = params.mass_kg * params.g_m_s2  # the last commanded thrust and u_tr (the lag state's)
@@ -159,12 +159,8 @@ class FollowerAgent:
         if self.mpc.formulation is FollowerFormulation.LAG_AWARE:
             lag = propagate_lag(lag_state(state, self._thrust_n, self.params), self._u_tr, attitude_age_s,
                                 self.mpc.config.lag)
-        if isinstance(others, OtherPaths):
-            other: Mapping[int, NeighbourData] | OtherPaths | None = others.without((self.sysid,))
-        else:
-            other = None if others is None else {j: d for j, d in others.items() if j != self.sysid}
         t0 = timer()
-        res = self.mpc.solve(x_tr, neighbours, now_s=now_s, lag_state=lag, others=other,
+        res = self.mpc.solve(x_tr, neighbours, now_s=now_s, lag_state=lag, others=others,
                              cooperative=self.cooperative)
         solve_s = timer() - t0
         thrust, q, eul = attitude_setpoint_from_u_tr(res.u_tr, yaw_ref_rad, self.params)

@@ -302,10 +302,10 @@ class FollowerMpc:
 
     def __init__(self, params: QuadParams, offsets: Mapping[int, Sequence[float] | np.ndarray],
                  config: FollowerMpcConfig = FollowerMpcConfig(), accel_box: AccelBox | None = None, *,
-                 slots: int = DEFAULT_SLOTS, cache_dir: str | None = None) -> None:
-        """``slots``: how many vehicles (neighbours first, then others to avoid) the compiled
-        step data takes per solve; more are range-tested in numpy (slower, the same result).
-        ``cache_dir``: where its compiled function is kept (default: vehicles.compiled's)."""
+                 slots: int = DEFAULT_SLOTS, cache_dir: str | None = None, sysid: int | None = None) -> None:
+        """``slots``: how many neighbours the compiled step data takes per solve (more: it is
+        rebuilt for them). ``cache_dir``: where its compiled function is kept (default:
+        vehicles.compiled's). ``sysid``: the follower's own, left out of ``solve``'s ``others``."""
         if not isinstance(config, FollowerMpcConfig):
             raise ValueError(f"config must be a FollowerMpcConfig, got {type(config).__name__}")
         if isinstance(slots, bool) or not isinstance(slots, int) or slots < 1:
@@ -365,6 +365,8 @@ class FollowerMpc:
         self._cache_dir = cache_dir
         self._data = StepData(self._matrices, slots, self._spec, cache_dir)
         self._live: FollowerMpcConfig | None = None  # the config whose live numbers the buffers hold
+        self._own = () if sysid is None else (int(sysid),)
+        self._paths_spec: tuple = ()  # (set with the live numbers)
         self._offsets: dict[int, np.ndarray] = {}
         self._apply_offsets(_validate_offsets(offsets))
         q0 = np.zeros(nz)
@@ -475,9 +477,9 @@ class FollowerMpc:
     @property
     def paths_spec(self) -> tuple:
         """What :meth:`predict_others` depends on (an :class:`OtherPaths`' ``spec``)."""
-        cfg = self.config
-        return (self._built.horizon, self._built.sample_s, self._built.discretisation, cfg.info, cfg.prediction,
-                cfg.separation.max_age_s)
+        if self.config is not self._live:
+            self._refresh_live()
+        return self._paths_spec
 
     def predict_others(self, others: Mapping[int, NeighbourData], now_s: float | None = None) -> OtherPaths:
         """Every vehicle of ``others`` predicted over the horizon as a neighbour would be (its
@@ -502,7 +504,7 @@ class FollowerMpc:
                 m = self._path_map(age, data.u_plan.shape[0])
             m.dot(data.flat, out=paths[len(ids)])
             ids.append(j)
-        return OtherPaths(np.array(ids, dtype=int), paths[:len(ids)].reshape(len(ids), n + 1, 3), self.paths_spec)
+        return OtherPaths(np.array(ids, dtype=int), paths[:len(ids)].reshape(len(ids), n + 1, 3), self._paths_spec)
 
     def solve(self, x_tr: np.ndarray, neighbours: Mapping[int, NeighbourData], now_s: float | None = None, *,
               lag_state: np.ndarray | None = None, others: Mapping[int, NeighbourData] | OtherPaths | None = None,
@@ -516,7 +518,8 @@ class FollowerMpc:
         (:func:`~gcs.control.follower_model.lag_state`; default: this MPC's own prediction).
         ``others``: the latest data of any other vehicle to keep d_safe from, or those
         vehicles predicted once for the whole step (:meth:`predict_others`; the neighbours
-        are kept from in any case and left out of it; the follower itself must not be among them);
+        are kept from in any case and left out of it; the follower itself is left out when
+        the MPC was given its ``sysid``, else it must not be among them);
         ``cooperative``: those of them that avoid too (other followers: each takes half).
         """
         d = self._data
@@ -594,6 +597,8 @@ class FollowerMpc:
             self._maps.clear()  # the neighbours' path maps depend on both
         self._data.par[4] = cfg.z_min_m
         self._reach2 = (self._d_safe + cfg.separation.range_m) ** 2
+        self._paths_spec = (self._built.horizon, self._built.sample_s, self._built.discretisation, cfg.info,
+                            cfg.prediction, cfg.separation.max_age_s)
         self._live = cfg
 
     def _result(self, sol: QpSolution, x0: np.ndarray, used: tuple[int, ...]) -> FollowerMpcResult:
@@ -630,16 +635,15 @@ class FollowerMpc:
             return None
         if not isinstance(others, OtherPaths):
             others = self.predict_others(others, now_s)
-        elif others.spec != self.paths_spec:
-            raise ValueError(f"others were predicted for {others.spec}, this follower predicts {self.paths_spec}")
-        if not others.ids.size:
+        elif others.spec != self._paths_spec:
+            raise ValueError(f"others were predicted for {others.spec}, this follower predicts {self._paths_spec}")
+        rows = others.rows
+        out = [r for j in (*self._neighbour_ids, *self._own, *others.skip) if (r := rows.get(j)) is not None]
+        if len(out) >= len(rows):  # every one a neighbour, the follower itself or left out
             return None
         gap = others.paths[:, 1:] - self._data.p_lin[1:]
         d2 = np.einsum("vhk,vhk->vh", gap, gap).min(axis=1)
-        for j in (*self._neighbour_ids, *others.skip):  # kept from as neighbours, or left out
-            r = others.rows.get(j)
-            if r is not None:
-                d2[r] = math.inf
+        d2[out] = math.inf  # kept from as neighbours, or left out
         idx = np.flatnonzero(d2 < self._reach2)
         if not idx.size:
             return None
