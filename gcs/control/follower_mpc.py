@@ -151,16 +151,11 @@ class OtherPaths:
     ids: np.ndarray  # (V,) their sysids
     paths: np.ndarray  # (V, N + 1, 3) their assumed positions at h = 0..N
     spec: tuple  # what the prediction depends on (horizon, sample, info, prediction, max age)
-    skip: frozenset[int] = frozenset()  # sysids left out (``without``)
     rows: dict[int, int] = field(default_factory=dict)  # sysid -> row (filled in when empty)
 
     def __post_init__(self) -> None:
         if not self.rows:
             self.rows.update((int(j), r) for r, j in enumerate(self.ids))
-
-    def without(self, sysids: Collection[int]) -> OtherPaths:
-        """The same paths less those of ``sysids`` (e.g. the follower's own; nothing copied)."""
-        return OtherPaths(self.ids, self.paths, self.spec, self.skip | frozenset(sysids), self.rows)
 
 
 @dataclass(frozen=True, slots=True)
@@ -638,12 +633,12 @@ class FollowerMpc:
         elif others.spec != self._paths_spec:
             raise ValueError(f"others were predicted for {others.spec}, this follower predicts {self._paths_spec}")
         rows = others.rows
-        out = [r for j in (*self._neighbour_ids, *self._own, *others.skip) if (r := rows.get(j)) is not None]
-        if len(out) >= len(rows):  # every one a neighbour, the follower itself or left out
+        out = {r for j in (*self._neighbour_ids, *self._own) if (r := rows.get(j)) is not None}
+        if len(out) >= len(rows):  # every one a neighbour or the follower itself
             return None
         gap = others.paths[:, 1:] - self._data.p_lin[1:]
         d2 = np.einsum("vhk,vhk->vh", gap, gap).min(axis=1)
-        d2[out] = math.inf  # kept from as neighbours, or left out
+        d2[list(out)] = math.inf  # kept from as neighbours (or the follower itself)
         idx = np.flatnonzero(d2 < self._reach2)
         if not idx.size:
             return None

@@ -14,6 +14,7 @@ import pytest
 
 from mavswarm.cli import build_parser
 from sitl.launcher import free_base_port
+from sitl.scenarios import resolve_scenario
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -110,3 +111,13 @@ def test_demo_flies_the_spiral_with_four_followers_unless_told():
     assert sc.name == "spiral-4f" and len(sc.starts) == 5 and len(sc.formation.followers) == 4
     assert scenario_from_args(_with_demo_defaults(parser.parse_args(["demo", "--followers", "2"]))).name == "spiral-2f"
     assert scenario_from_args(_with_demo_defaults(parser.parse_args(["demo", "--scenario", "line"]))).name == "line"
+
+
+def test_live_commands_take_no_avoidance_as_simulate_does():
+    from mavswarm.simulate import follower_config_from_args
+
+    parser = build_parser()
+    for cmd in (["demo"], ["formation", "--scenario", "line"], ["simulate", "--out", "x"]):
+        sc = resolve_scenario("line")
+        assert follower_config_from_args(parser.parse_args(cmd), sc).separation.enabled
+        assert not follower_config_from_args(parser.parse_args([*cmd, "--no-avoidance"]), sc).separation.enabled

@@ -99,3 +99,15 @@ def test_row_conversions_equal_the_single_ones():
     v = rng.normal(size=(5, 3))
     assert np.allclose(frames.rows_enu_to_ned(v), [frames.enu_to_ned(r) for r in v])
     assert np.allclose(frames.rows_flu_to_frd(v), [frames.flu_to_frd(r) for r in v])
+
+
+def test_closed_form_frame_change_is_the_matrix_one():
+    """quat_*_to_* (a fixed quaternion product) and quat_to_euler (five matrix entries) equal
+    their definitions through the rotation matrices."""
+    rng = np.random.default_rng(2)
+    for _ in range(500):
+        q = frames.quat_normalize(rng.normal(size=4))
+        by_matrix = frames.matrix_to_quat(frames.T_NED_ENU @ frames.quat_to_matrix(q) @ frames.T_FLU_FRD)
+        np.testing.assert_allclose(frames.quat_ned_frd_to_enu_flu(q), by_matrix, atol=1e-14)
+        np.testing.assert_allclose(frames.quat_enu_flu_to_ned_frd(q), by_matrix, atol=1e-14)
+        assert frames.quat_to_euler(q) == frames.matrix_to_euler(frames.quat_to_matrix(q))

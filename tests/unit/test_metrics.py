@@ -79,3 +79,33 @@ def test_min_separation_names_the_pair_and_finds_a_pass_between_samples(tmp_path
     assert m["min_separation_m"] == pytest.approx(0.2, abs=0.01)  # the rows alone say 0.63 m
     assert m["min_separation_t_s"] == pytest.approx(1.35, abs=0.02)
     assert min_separation(read_run_log(path))["min_separation_m"] == m["min_separation_m"]
+
+
+def test_min_separation_pruning_gives_the_exhaustive_answer(tmp_path, monkeypatch):
+    """A swarm of random walkers: the pairs skipped by their lower bound never held the
+    closest approach (the same result as evaluating every pair), and a log with a missing
+    row takes the pairwise path."""
+    from gcs import metrics
+
+    rng = np.random.default_rng(5)
+    n, steps = 12, 30
+    p = rng.uniform(-6, 6, size=(n, 3))
+    v = rng.normal(scale=1.5, size=(n, 3))
+    for case in ("aligned", "gap"):
+        path = tmp_path / f"{case}.csv"
+        with RunLogWriter(path) as log:
+            for k in range(steps):
+                t = 0.3 * k
+                for i in range(n):
+                    if case == "gap" and i == 4 and k == 7:
+                        continue
+                    q = p[i] + v[i] * t
+                    log.write(_row(t, i + 1, "leader" if i == 0 else "follower", 0.0)
+                              | {"x_m": q[0], "y_m": q[1], "z_m": q[2], "vx_m_s": v[i][0], "vy_m_s": v[i][1],
+                                 "vz_m_s": v[i][2]})
+                log.flush_step()
+        pruned = min_separation(read_run_log(path))
+        with monkeypatch.context() as mp:
+            mp.setattr(metrics, "_lower_bounds", lambda t, pos, vel, a: np.full(len(pos) - a - 1, -np.inf))
+            exhaustive = min_separation(read_run_log(path))
+        assert pruned == exhaustive and pruned["min_separation_m"] is not None

@@ -101,3 +101,55 @@ def test_stale_data_of_a_stranger_is_not_used():
     res = mpc.solve(np.array([0.0, 0.0, 2.0, 0.0, 0.0, 0.0]), lead, now_s=10.0,
                     others={7: _still(7, [2.0, 0.0, 2.0], t_s=5.0)})
     assert res.separation_vehicles == ()
+
+
+def test_compiled_rows_are_the_half_spaces_of_their_definition():
+    """SeparationRows against the formula written out here: for a vehicle j with share s,
+    stage h's two rows are n . Su_h (n = n_h, then n_{h-1}, rotated keep_right about +z) with
+    lower bound s d_safe + n . (c_j(h) - p_free(h)), c_j = p_j + (1 - s)(p_lin - p_j)."""
+    rng = np.random.default_rng(3)
+    su3 = rng.normal(size=(N, 3, 3 * N))
+    p_lin = rng.normal(size=(N + 1, 3))
+    p_free = rng.normal(size=(N, 3))
+    others = [p_lin + rng.normal(scale=0.8, size=(N + 1, 3)) for _ in range(4)]
+    others[1] = p_lin.copy()  # on top of each other: separated along +x
+    share = np.array([1.0, 0.5, 0.5, 1.0])
+    cfg = SeparationConfig()
+    rows, lower, used = separation_rows(p_lin, others, share, su3, p_free, D_SAFE, cfg)
+    c, s = math.cos(cfg.keep_right_rad), math.sin(cfg.keep_right_rad)
+    closest = [min(np.linalg.norm(p_lin[h] - o[h]) for h in range(1, N + 1)) for o in others]
+    assert used == sorted(range(4), key=lambda i: closest[i])[:cfg.max_vehicles]
+    for k, j in enumerate(used):
+        pj = others[j]
+
+        def normal(h):
+            d = p_lin[h] - pj[h]
+            n = d / np.linalg.norm(d) if np.linalg.norm(d) >= 1e-6 else np.array([1.0, 0.0, 0.0])
+            return np.array([c * n[0] - s * n[1], s * n[0] + c * n[1], n[2]])
+
+        for first in (True, False):
+            for h in range(1, N + 1):
+                n = normal(h if first else h - 1)
+                r = 2 * N * k + (0 if first else N) + h - 1
+                centre = pj[h] + (1.0 - share[j]) * (p_lin[h] - pj[h])
+                np.testing.assert_allclose(rows[r], n @ su3[h - 1], atol=1e-12)
+                assert lower[r] == pytest.approx(share[j] * D_SAFE + n @ (centre - p_free[h - 1]), abs=1e-12)
+
+
+def test_others_predicted_once_give_the_same_solve_as_the_mapping():
+    """predict_others once for the step, shared by the followers, is what each follower
+    would predict itself from the mapping; the follower's own entry is left out."""
+    lead = {1: _still(1, LEADER)}
+    heard = {**lead, 5: _still(5, [2.0, 0.4, 2.0]), 6: _still(6, [1.0, -0.6, 2.0]), 7: _still(7, [0.0, 0.0, 2.0])}
+    x0 = np.array([0.0, 0.0, 2.0, 1.0, 0.0, 0.0])
+    mapping = FollowerMpc(PAPER_QUAD, {1: [4.0, 20.0, 0.0]}, _cfg(), sysid=7)
+    shared = FollowerMpc(PAPER_QUAD, {1: [4.0, 20.0, 0.0]}, _cfg(), sysid=7)
+    paths = shared.predict_others(heard)
+    assert sorted(paths.ids.tolist()) == [1, 5, 6, 7]
+    a = mapping.solve(x0, lead, others=heard, cooperative={5, 6})
+    b = shared.solve(x0, lead, others=paths, cooperative={5, 6})
+    assert 7 not in a.separation_vehicles and set(a.separation_vehicles) == set(b.separation_vehicles) == {5, 6}
+    np.testing.assert_array_equal(a.plan, b.plan)
+    other = FollowerMpc(PAPER_QUAD, {1: [4.0, 20.0, 0.0]}, _cfg(max_age_s=0.5))
+    with pytest.raises(ValueError, match="predicted"):
+        other.solve(x0, lead, others=paths)
