@@ -309,6 +309,7 @@ class AttitudeMpc:
         self._g_lin = self._condenser.g  # f = G [x0, ref] (a view of the condenser's output)
         self._bounds_sent = math.nan  # the thrust whose rotor bounds the solver has
         self._f = np.zeros(3 * n)
+        self._xr = np.zeros(9)  # [x0, ref] of the last solve
         big = np.full(3 * n, 1e30)
         self._solver = make_dense_solver(QpBackend.DAQP, self._condenser.h, np.zeros(3 * n), a_rot, -big, big,
                                          self._l[6 * n:], self._u[6 * n:], QpSettings(max_iter=self.config.max_iter))
@@ -404,7 +405,10 @@ class AttitudeMpc:
             self._condenser(o)
             self._sched = o
             solver.update(h=self._condenser.h)
-        np.matmul(self._g_lin, xr, out=self._f)  # Gamma' W (Phi x0 - ref)
+        # Gamma' W (Phi x0 - ref): np.dot on a preallocated vector is the same BLAS gemv as
+        # matmul of the tuple, without the ufunc's dispatch and the tuple's conversion.
+        self._xr[:] = xr
+        np.dot(self._g_lin, self._xr, out=self._f)
         if self._bounds_sent != self._thrust:
             solver.update_rows(self._f)  # the rotor rows' bounds are the back-end's own arrays
             self._bounds_sent = self._thrust
