@@ -417,10 +417,11 @@ class AttitudeMpc:
         sol = solver.solve()
         if sol.status is QpStatus.SOLVED:  # the common case, in short
             x = sol.x
-            if math.isfinite(x.sum()):
+            z = x.tolist()  # the sum of Python floats: finite as x.sum() is, without numpy's dispatch
+            if math.isfinite(sum(z)):
                 self._plan, self._plan_age = x.reshape(self._n, 3), 0  # a fresh array from the solver
                 tau = x[:3].copy()
-                t0, t1, t2 = tau.tolist()
+                t0, t1, t2 = z[0], z[1], z[2]
                 lo2, hi2 = self._lo2, self._hi2  # the inverse mixer on floats (as _finish does on arrays)
                 omega = np.array([math.sqrt(min(max(m0 * thrust + (a * t0 + b * t1 + c * t2), lo2), hi2))
                                   for m0, (a, b, c) in self._mixer_rows])
