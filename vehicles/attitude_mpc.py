@@ -237,7 +237,7 @@ class AttitudeMpc:
         span = hi2 - lo2
         self._m0 = np.tile(minv[:, 0] / span, n)  # Omega^2 / span per newton of thrust
         self._m0_stage, self._minv_tau = minv[:, 0].copy(), minv[:, 1:].copy()  # Omega^2 = M^-1 [F, tau]
-        self._mixer_rows = tuple(zip(self._m0_stage.tolist(), map(tuple, self._minv_tau.tolist())))
+        self._mixer_rows = tuple((m0, *row) for m0, row in zip(self._m0_stage.tolist(), self._minv_tau.tolist()))
         self._lo2, self._hi2 = lo2, hi2
         self._lo2s, self._hi2s = lo2 / span, hi2 / span
         room = config.thrust_headroom * span
@@ -422,9 +422,14 @@ class AttitudeMpc:
                 self._plan, self._plan_age = x.reshape(self._n, 3), 0  # a fresh array from the solver
                 tau = x[:3].copy()
                 t0, t1, t2 = z[0], z[1], z[2]
-                lo2, hi2 = self._lo2, self._hi2  # the inverse mixer on floats (as _finish does on arrays)
-                omega = np.array([math.sqrt(min(max(m0 * thrust + (a * t0 + b * t1 + c * t2), lo2), hi2))
-                                  for m0, (a, b, c) in self._mixer_rows])
+                # The inverse mixer on floats (as _finish does on arrays), its 4 rows written out:
+                # a list comprehension's frame costs more than the arithmetic.
+                lo2, hi2, sqrt = self._lo2, self._hi2, math.sqrt
+                (m0, a0, b0, c0), (m1, a1, b1, c1), (m2, a2, b2, c2), (m3, a3, b3, c3) = self._mixer_rows
+                omega = np.array((sqrt(min(max(m0 * thrust + (a0 * t0 + b0 * t1 + c0 * t2), lo2), hi2)),
+                                  sqrt(min(max(m1 * thrust + (a1 * t0 + b1 * t1 + c1 * t2), lo2), hi2)),
+                                  sqrt(min(max(m2 * thrust + (a2 * t0 + b2 * t1 + c2 * t2), lo2), hi2)),
+                                  sqrt(min(max(m3 * thrust + (a3 * t0 + b3 * t1 + c3 * t2), lo2), hi2))))
                 wall = self._timer() - t_start if self._timer is not None else sol.solve_time_s
                 return AttitudeMpcResult(tau, omega, thrust, AttitudeMpcStatus.SOLVED, None, wall, sol.iterations,
                                          thrust != f_ref, sol.solve_time_s)
