@@ -413,7 +413,7 @@ class AttitudeMpc:
             solver.update_rows(self._f)  # the rotor rows' bounds are the back-end's own arrays
             self._bounds_sent = self._thrust
         else:
-            solver.update(q=self._f)
+            solver.update_q(self._f)
         sol = solver.solve()
         if sol.status is QpStatus.SOLVED:  # the common case, in short
             x = sol.x

@@ -87,6 +87,8 @@ class DenseQpSolver(Protocol):
 
     def update_rows(self, q: np.ndarray, a: np.ndarray | None = None) -> None: ...
 
+    def update_q(self, q: np.ndarray) -> None: ...
+
     def solve(self) -> QpSolution: ...
 
     def set_iteration_limit(self, max_iter: int) -> None: ...
@@ -154,6 +156,13 @@ class _Daqp:
             self.update(q=q, l=self.row_lower, u=self.row_upper, a=a)
         else:
             self._model.update(f=q, bupper=self._bu, blower=self._bl)
+
+    def update_q(self, q: np.ndarray) -> None:
+        """A new ``q`` alone (float64, contiguous): straight to daqp, the per-solve case."""
+        if self._warm:
+            self._model.update(f=q)
+        else:
+            self.update(q=q)
 
     def solve(self) -> QpSolution:
         x, _fval, flag, info = self._model.solve()  # x: a fresh float64 array
@@ -250,6 +259,10 @@ class _Osqp:
     def update_rows(self, q: np.ndarray, a: np.ndarray | None = None) -> None:
         """A new ``q``, the row bounds as ``row_lower``/``row_upper`` hold them, and A if given."""
         self.update(q=q, l=self.row_lower, u=self.row_upper, a=a)
+
+    def update_q(self, q: np.ndarray) -> None:
+        """A new ``q`` alone."""
+        self.update(q=q)
 
     def solve(self) -> QpSolution:
         res = self._solver.solve(raise_error=False)
