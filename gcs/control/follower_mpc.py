@@ -637,9 +637,10 @@ class FollowerMpc:
         if len(out) >= len(rows):  # every one a neighbour or the follower itself
             return None
         gap = others.paths[:, 1:] - self._data.p_lin[1:]
-        d2 = np.einsum("vhk,vhk->vh", gap, gap).min(axis=1)
+        # (the ufunc methods themselves: .min() and flatnonzero() add Python wrappers per step)
+        d2 = np.minimum.reduce(np.einsum("vhk,vhk->vh", gap, gap), axis=1)
         d2[list(out)] = math.inf  # kept from as neighbours (or the follower itself)
-        idx = np.flatnonzero(d2 < self._reach2)
+        idx = (d2 < self._reach2).nonzero()[0]
         if not idx.size:
             return None
         idx = idx[np.argsort(d2[idx], kind="stable")[:self.config.separation.max_vehicles]]
