@@ -639,7 +639,8 @@ class FollowerMpc:
         gap = others.paths[:, 1:] - self._data.p_lin[1:]
         # (the ufunc methods themselves: .min() and flatnonzero() add Python wrappers per step)
         d2 = np.minimum.reduce(np.einsum("vhk,vhk->vh", gap, gap), axis=1)
-        d2[list(out)] = math.inf  # kept from as neighbours (or the follower itself)
+        for r in out:  # kept from as neighbours (or the follower itself); (a few: no fancy index)
+            d2[r] = math.inf
         idx = (d2 < self._reach2).nonzero()[0]
         if not idx.size:
             return None
