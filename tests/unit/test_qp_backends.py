@@ -58,6 +58,22 @@ def test_both_back_ends_agree_on_random_qps_and_their_updates():
         assert np.all(ax >= l - 1e-6) and np.all(ax <= u + 1e-6)
 
 
+@pytest.mark.parametrize("warm", [True, False])
+@pytest.mark.parametrize("backend", list(QpBackend))
+def test_update_q_is_update_with_q_alone(backend, warm):
+    rng = np.random.default_rng(5)
+    h, q, a, lb, ub, l, u = _random_qp(rng)
+    settings = QpSettings(eps_abs=1e-9, eps_rel=1e-9, max_iter=100000, warm_start=warm)
+    by_keyword, direct = (make_dense_solver(backend, h, q, a, lb, ub, l, u, settings) for _ in range(2))
+    for _ in range(5):  # the same sequence of linear terms: the same solutions, bit for bit
+        q = rng.normal(size=q.size) * 5
+        by_keyword.update(q=q)
+        direct.update_q(q)
+        s1, s2 = by_keyword.solve(), direct.solve()
+        assert s1.status is s2.status is QpStatus.SOLVED
+        assert s1.x.tobytes() == s2.x.tobytes() and s1.iterations == s2.iterations
+
+
 @pytest.mark.parametrize("backend", list(QpBackend))
 def test_infeasible_and_iteration_limited_problems_say_so(backend):
     h = np.eye(2)
