@@ -3,9 +3,13 @@ that give way to a stop request.
 
 A request (LAND, HOLD, a parameter) waits for its answer with retries: 1.5 s per vehicle
 when one does not answer. Asked one vehicle after the other, a swarm of a hundred on an
-overloaded machine took minutes to land and ignored Ctrl-C meanwhile; asked all at once
-(one short-lived thread each) it takes one request's time, and the caller's deadline bounds
-it whatever the vehicles do.
+overloaded machine took minutes to land and ignored Ctrl-C meanwhile; asked all at once it
+takes about one request's time, and the caller's deadline bounds it whatever the vehicles do.
+"All at once" is at most ``REQUEST_THREADS`` short-lived threads taking the vehicles in turn:
+with a thread per vehicle, 250 threads contending for the GIL starved the side thread that
+keeps the setpoint streams alive (each thread gets the GIL about once per N switch
+intervals), and vehicles already switched to OFFBOARD hit their offboard-loss failsafe
+while the rest were being asked.
 """
 
 from __future__ import annotations
@@ -25,33 +29,44 @@ __all__ = ["each_link", "Stopped", "sample_after", "SHUTDOWN_REQUEST_S"]
 log = logging.getLogger(__name__)
 
 SHUTDOWN_REQUEST_S = 4.0  # wall: each request to every vehicle at exit (LAND, COM_OF_TIMED) ends within this
+REQUEST_THREADS = 16  # threads asking the vehicles of one swarm-wide request (each waits on its answer)
 
 
 def each_link(links: Mapping[int, MavlinkLink], request: Callable[[int, MavlinkLink], object], deadline_s: float,
               what: str) -> dict[int, str]:
-    """``request(sysid, link)`` for every link at once; waits at most ``deadline_s`` (wall) for
-    all of them. Returns sysid -> the error of each that failed or had not answered in time
-    (logged), so the caller knows who did not get it."""
+    """``request(sysid, link)`` for every link, ``REQUEST_THREADS`` at a time; waits at most
+    ``deadline_s`` (wall) for all of them (a vehicle not asked by then is not asked). Returns
+    sysid -> the error of each that failed or had not answered in time (logged), so the
+    caller knows who did not get it."""
     errors: dict[int, str] = {}
+    done: set[int] = set()
     lock = threading.Lock()
-
-    def one(s: int, link: MavlinkLink) -> None:
-        try:
-            request(s, link)
-        except LINK_ERRORS as e:
-            with lock:
-                errors[s] = str(e) or type(e).__name__
-
-    threads = {s: threading.Thread(target=one, args=(s, link), name=f"{what}-{s}", daemon=True)
-               for s, link in links.items()}
-    for t in threads.values():
-        t.start()
+    todo = list(links.items())
     end = time.monotonic() + deadline_s
-    for t in threads.values():
+
+    def work() -> None:
+        while time.monotonic() < end:
+            with lock:
+                if not todo:
+                    return
+                s, link = todo.pop(0)
+            try:
+                request(s, link)
+            except LINK_ERRORS as e:
+                with lock:
+                    errors[s] = str(e) or type(e).__name__
+            with lock:
+                done.add(s)
+
+    threads = [threading.Thread(target=work, name=f"{what}-{k}", daemon=True)
+               for k in range(min(REQUEST_THREADS, len(todo)))]
+    for t in threads:
+        t.start()
+    for t in threads:
         t.join(max(0.0, end - time.monotonic()))
     with lock:
-        for s, t in threads.items():
-            if t.is_alive():
+        for s in links:
+            if s not in done:
                 errors.setdefault(s, f"no answer within {deadline_s:g} s")
         out = dict(errors)
     for s, e in sorted(out.items()):
