@@ -24,7 +24,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -246,13 +246,12 @@ def run_offline(config: OfflineConfig, log_path: Path, *, progress: bool = False
             fsteps = {}
             shared: OtherPaths | None = None  # everyone heard alike: the others' paths predicted once
             for i, agent in followers.items():
+                others: Mapping[int, NeighbourData] | OtherPaths | None
                 if links is None or not links.neighbour_active:
-                    h = heard
-                    shared = agent.predict_others(heard, reuse=shared)
-                    fs = agent.step(t, vehicles.view(i), h, yaw_ref, timer, others=shared)
+                    h, others = heard, (shared := agent.predict_others(heard, reuse=shared))
                 else:
-                    h = links.heard_by(i, t, at_rest)
-                    fs = agent.step(t, vehicles.view(i), h, yaw_ref, timer, others=h)
+                    h = others = links.heard_by(i, t, at_rest)
+                fs = agent.step(t, vehicles.view(i), h, yaw_ref, timer, others=others)
                 send(i, AttitudeSetpoint(fs.q_wxyz_enu_flu, fs.thrust_n), t)
                 fsteps[i] = fs
             parts.lap("followers")

@@ -622,10 +622,10 @@ class FollowerMpc:
                                  used, x0, self._mfull)
 
     def _near_others(self, others: Mapping[int, NeighbourData] | OtherPaths | None,
-                     now_s: float | None) -> tuple[OtherPaths, np.ndarray] | None:
+                     now_s: float | None) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """The vehicles of ``others`` (not neighbours) whose paths come within reach, nearest
-        first, at most ``max_vehicles`` of them, with their smallest squared distance to the
-        linearisation path over h = 1..N; None if none."""
+        first, at most ``max_vehicles`` of them: (sysids, paths, smallest squared distance to
+        the linearisation path over h = 1..N); None if none."""
         if not others:
             return None
         if not isinstance(others, OtherPaths):
@@ -645,9 +645,9 @@ class FollowerMpc:
         if not idx.size:
             return None
         idx = idx[np.argsort(d2[idx], kind="stable")[:self.config.separation.max_vehicles]]
-        return OtherPaths(others.ids[idx], others.paths[idx], others.spec), d2[idx]
+        return others.ids[idx], others.paths[idx], d2[idx]
 
-    def _separation(self, count: int, near_others: tuple[OtherPaths, np.ndarray] | None,
+    def _separation(self, count: int, near_others: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
                     cooperative: Collection[int]) -> tuple[tuple[int, ...], np.ndarray | None]:
         """Fill the separation rows when a vehicle is in range (the first ``count``
         neighbours' slots, ``near_others``); returns the vehicles used and the new A (None:
@@ -659,9 +659,10 @@ class FollowerMpc:
             paths = list(d.paths[:count].reshape(count, n + 1, 3))
             d2 = list(d.d2[:count])
             if near_others is not None:
-                ids = ids + [int(j) for j in near_others[0].ids]
-                paths += list(near_others[0].paths)
-                d2 += list(near_others[1])
+                near_ids, near_paths, near_d2 = near_others
+                ids = ids + [int(j) for j in near_ids]
+                paths += list(near_paths)
+                d2 += list(near_d2)
             chosen = self._sep_rows(d.p_lin, paths, np.array(d2), [0.5 if j in cooperative else 1.0 for j in ids],
                                     d.p_free)  # (writes A's block and the rows' bounds)
             used = tuple(ids[i] for i in chosen)

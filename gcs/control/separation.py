@@ -131,7 +131,7 @@ class SeparationRows:
         self._call = BufferCall(fn)
         self._call.bind_res(0, block.reshape(-1))
         self._call.bind_res(1, lower)
-        self._n, self._k, self.config = n, k, config
+        self._k = k
         self._reach2 = (d_safe_m + config.range_m) ** 2
         a = self._call.args
         a[5][:] = su3.reshape(3 * n, 3 * n).ravel()  # C-ordered Su: read as Su' (column-major)

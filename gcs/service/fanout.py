@@ -41,15 +41,16 @@ def each_link(links: Mapping[int, MavlinkLink], request: Callable[[int, MavlinkL
     errors: dict[int, str] = {}
     done: set[int] = set()
     lock = threading.Lock()
-    todo = list(links.items())
+    todo = iter(list(links.items()))
     end = time.monotonic() + deadline_s
 
     def work() -> None:
         while time.monotonic() < end:
             with lock:
-                if not todo:
-                    return
-                s, link = todo.pop(0)
+                item = next(todo, None)
+            if item is None:
+                return
+            s, link = item
             try:
                 request(s, link)
             except LINK_ERRORS as e:
@@ -59,7 +60,7 @@ def each_link(links: Mapping[int, MavlinkLink], request: Callable[[int, MavlinkL
                 done.add(s)
 
     threads = [threading.Thread(target=work, name=f"{what}-{k}", daemon=True)
-               for k in range(min(REQUEST_THREADS, len(todo)))]
+               for k in range(min(REQUEST_THREADS, len(links)))]
     for t in threads:
         t.start()
     for t in threads:
