@@ -1,23 +1,28 @@
 """P2/P3's per-step QP data as one compiled function: the cost's linear term, the bounds and
-the separation range test, from the measured state and the other vehicles' assumed paths.
+the separation rows, from the measured state and the other vehicles' assumed paths.
 
 :class:`FollowerMpc <gcs.control.follower_mpc.FollowerMpc>` builds its condensed QP once;
-what changes every step is affine in the step's numbers, and is computed here in one call
-of a casadi function compiled to C (:mod:`vehicles.compiled`) on fixed numpy buffers:
+what changes every step is computed here in one call of a casadi function compiled to C
+(:mod:`vehicles.compiled`) on fixed numpy buffers:
 
 - inputs: ``x0`` (the follower's state), ``paths`` (``slots`` rows, each a vehicle's
-  assumed positions at h = 0..N, stage-major), ``weights`` (per slot: 1/n for each of the
-  n cost neighbours, 0 for a vehicle that is only avoided), ``last`` (the last solved plan,
-  zeros before the first) and ``par`` = [mean offset d (3), n, z_min, slots in use];
+  assumed positions at h = 0..N, stage-major: the neighbours first, then other vehicles
+  to keep d_safe from), ``weights`` (per slot: 1/n for each of the n cost neighbours, 0 for
+  a vehicle that is only avoided), ``last`` (the last solved plan, zeros before the first),
+  ``par`` = [mean offset d (3), n, z_min, slots in use]; with separation rows also
+  ``share`` (per slot, its part of the separation), ``sep`` = [d_safe, cos, sin of
+  keep-right, (d_safe + range)^2] and ``su_t`` (Su, C-ordered: set once);
 - outputs: ``q`` (the linear term, with the slack's price), ``lower``/``upper`` (the rows:
-  z(h) | v(h) | separation, the last filled by the caller when a vehicle is in range),
-  ``p_lin`` (the follower's positions under its previous plan shifted, h = 0..N, from the
-  measured state), ``p_free`` (its positions with U = 0, h = 1..N), ``d2`` (per slot, the
-  smallest squared distance between p_lin and that path over h = 1..N) and ``scalars`` =
-  [a sum of x0, q and the bounds (finite iff they all are), the smallest d2 of the slots in use].
+  z(h) | v(h) | separation), ``p_lin`` (the follower's positions under its previous plan
+  shifted, h = 0..N, from the measured state), ``p_free`` (its positions with U = 0,
+  h = 1..N), ``d2`` (per slot, the smallest squared distance between p_lin and that path
+  over h = 1..N), ``finite`` (a sum of x0, q and the bounds: finite iff they all are); with
+  separation rows also ``block`` (A's separation rows with the slack's column, C-ordered),
+  ``pick`` (the slots of the K nearest slots in use within reach, nearest first, ties to
+  the lower slot) and ``used`` (how many: the rows of the others are empty).
 
 The formulas are those of ``docs/follower-control.md`` (the relaxed z and X_tr bounds) and
-:mod:`gcs.control.separation` (the linearisation path), written once in casadi.
+:mod:`gcs.control.separation` (the linearisation path, the rows), written once in casadi.
 """
 
 from __future__ import annotations
@@ -27,11 +32,13 @@ from dataclasses import dataclass
 import casadi as cs
 import numpy as np
 
+from gcs.control.separation import row_function, rows_geometry
 from vehicles.compiled import BufferCall, compiled_cached
 
-__all__ = ["StepMatrices", "StepData", "PAR_SIZE"]
+__all__ = ["StepMatrices", "StepData", "PAR_SIZE", "SEP_SIZE"]
 
 PAR_SIZE = 6  # [d_x, d_y, d_z, n_neighbours, z_min, slots in use]
+SEP_SIZE = 4  # [d_safe, cos, sin of keep-right, (d_safe + range)^2]
 
 
 @dataclass(frozen=True)
@@ -92,7 +99,6 @@ def _function(m: StepMatrices, slots: int, name: str) -> cs.Function:
     shifted = cs.vertcat(last[3:], last[n3 - 3:])
     p_lin = cs.vertcat(x0[0:3], p_free + cs.mtimes(cs.DM(m.su), shifted))
     d2 = []
-    nearest = cs.SX(m.big)
     for j in range(slots):
         gap = paths[3:, j] - p_lin[3:]
         sq = [gap[3 * h] * gap[3 * h] + gap[3 * h + 1] * gap[3 * h + 1] + gap[3 * h + 2] * gap[3 * h + 2]
@@ -101,13 +107,46 @@ def _function(m: StepMatrices, slots: int, name: str) -> cs.Function:
         for s in sq[1:]:
             best = cs.fmin(best, s)
         d2.append(best)
-        nearest = cs.if_else(par[5] > j, cs.fmin(nearest, best), nearest)
+    ins, names = [x0, paths, weights, last, par], ["x0", "paths", "weights", "last", "par"]
+    outs = [q, lower, upper, p_lin, p_free, cs.vertcat(*d2)]
+    out_names = ["q", "lower", "upper", "p_lin", "p_free", "d2", "finite"]
     # Finite iff the state is and the data derived from it did not overflow (the bounds' +-big cancel).
-    scalars = cs.vertcat(cs.sum1(x0) + cs.sum1(q) + cs.sum1(lower) + cs.sum1(upper), nearest)
-    return cs.Function(name, [x0, paths, weights, last, par],
-                       [q, lower, upper, p_lin, p_free, cs.vertcat(*d2), scalars],
-                       ["x0", "paths", "weights", "last", "par"],
-                       ["q", "lower", "upper", "p_lin", "p_free", "d2", "scalars"])
+    if not m.n_sep:
+        outs.append(cs.sum1(x0) + cs.sum1(q) + cs.sum1(lower) + cs.sum1(upper))
+        return cs.Function(name, ins, outs, names, out_names)
+    # The separation: the K nearest slots in use within reach (ties: the lower slot), each
+    # picked by a masked sum, their normals and bounds (gcs.control.separation.rows_geometry).
+    share, sep = cs.SX.sym("share", slots), cs.SX.sym("sep", SEP_SIZE)
+    k = m.n_sep // (2 * n)
+    inr = [cs.logic_and(par[5] > j, d2[j] < sep[3]) for j in range(slots)]
+    rank = [sum((inr[i] * (d2[i] <= d2[j] if i < j else d2[i] < d2[j]) for i in range(slots) if i != j),
+                cs.SX(0.0)) for j in range(slots)]
+    count = sum(inr[1:], inr[0])
+    picked, shares, pick = [], [], []
+    for r in range(k):
+        sel = [cs.logic_and(inr[j], rank[j] == r) for j in range(slots)]
+        picked.append(sum((cs.if_else(sel[j], paths[:, j], 0.0) for j in range(1, slots)),
+                          cs.if_else(sel[0], paths[:, 0], 0.0)))
+        shares.append(sum((cs.if_else(sel[j], share[j], 0.0) for j in range(1, slots)),
+                          cs.if_else(sel[0], share[0], 0.0)))
+        pick.append(sum((sel[j] * j for j in range(1, slots)), cs.SX(0.0)))
+    active = cs.vertcat(*[count > r for r in range(k)])
+    normals, sep_lower = rows_geometry(p_lin, cs.horzcat(*picked), cs.vertcat(*shares), active, p_free, sep[0:3])
+    lower = cs.vertcat(lower[:4 * n], sep_lower)
+    outs[1] = lower
+    outs += [cs.sum1(x0) + cs.sum1(q) + cs.sum1(lower) + cs.sum1(upper), normals, active, cs.vertcat(*pick),
+             cs.fmin(count, k)]
+    base = cs.Function(f"{name}_base", [*ins, share, sep], outs)
+    # The rows n . Su_h, one stage per call of a small function (a loop in C, not 2KN (3N)
+    # lines of straight code: the step's time is mostly fetching its instructions).
+    sym = [cs.MX.sym(nm, base.sparsity_in(i)) for i, nm in enumerate([*names, "share", "sep"])]
+    su_t = cs.MX.sym("su_t", n3, n3)
+    res = base(*sym)
+    stages = row_function(n).map(f"{name}_rows", "serial", n, [2], [])
+    block = cs.horzcat(*[stages(res[7][:, (2 * j + half) * n:(2 * j + half + 1) * n], su_t, res[8][j])
+                         for j in range(k) for half in (0, 1)])
+    return cs.Function(name, [*sym, su_t], [*res[:7], block, res[9], res[10]], [*names, "share", "sep", "su_t"],
+                       [*out_names, "block", "pick", "used"])
 
 
 class StepData:
@@ -118,17 +157,23 @@ class StepData:
 
     def __init__(self, matrices: StepMatrices, slots: int, spec: object, cache_dir: str | None = None) -> None:
         n = matrices.horizon
-        name = f"follower_step_n{n}_x{matrices.sx.shape[1]}_s{slots}"
+        name = f"follower_step_n{n}_x{matrices.sx.shape[1]}_s{slots}_r{matrices.n_sep}"
         fn, self.compiled = compiled_cached(name, (spec, slots), lambda: _function(matrices, slots, name),
                                             packages=("vehicles", "gcs.control"), cache_dir=cache_dir)
         self._call = BufferCall(fn)
         self.trigger = self._call.trigger  # evaluate on what the inputs hold
         self.slots = slots
-        x0, paths, weights, last, par = self._call.args
-        self.x0, self.paths, self.weights, self.last, self.par = x0, paths.reshape(slots, 3 * n + 3), weights, last, par
-        q, lower, upper, p_lin, p_free, d2, scalars = self._call.res
-        self.q, self.lower, self.upper, self.d2, self.scalars = q, lower, upper, d2, scalars
-        self.p_lin, self.p_free = p_lin.reshape(n + 1, 3), p_free.reshape(n, 3)
+        args, res = self._call.args, self._call.res
+        self.x0, self.weights, self.last, self.par = args[0], args[2], args[3], args[4]
+        self.paths = args[1].reshape(slots, 3 * n + 3)
+        self.paths3 = args[1].reshape(slots, n + 1, 3)  # (the same, by stage)
+        self.q, self.lower, self.upper, self.d2, self.finite = res[0], res[1], res[2], res[5], res[6]
+        self.p_lin, self.p_free = res[3].reshape(n + 1, 3), res[4].reshape(n, 3)
+        self.has_rows = bool(matrices.n_sep)
+        if self.has_rows:
+            self.share, self.sep = args[5], args[6]
+            args[7][:] = matrices.su.ravel()  # C-ordered Su: read as Su' (column-major)
+            self.block, self.pick, self.used = res[7], res[8], res[9]
 
     def bind_bounds(self, lower: np.ndarray, upper: np.ndarray) -> None:
         """Write ``lower``/``upper`` into these arrays from now on (a QP back-end's own row bounds)."""
@@ -136,3 +181,7 @@ class StepData:
         self._call.bind_res(2, upper)
         self.lower, self.upper = lower, upper
 
+    def bind_block(self, block: np.ndarray) -> None:
+        """Write the separation rows (2 K N, 3N + 1) into ``block`` from now on (A's own rows)."""
+        self._call.bind_res(7, block.reshape(-1))
+        self.block = block

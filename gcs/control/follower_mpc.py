@@ -45,7 +45,7 @@ from gcs.control.follower_model import (
     state_size,
 )
 from gcs.control.info import InfoPattern
-from gcs.control.separation import SeparationConfig, SeparationRows, default_d_safe_m
+from gcs.control.separation import SeparationConfig, default_d_safe_m
 from vehicles.params import QuadParams
 from vehicles.qp_backends import QpBackend, QpSettings, QpSolution, QpStatus, make_dense_solver
 from vehicles.translational import AccelBox, feasible_accel_box
@@ -298,9 +298,11 @@ class FollowerMpc:
     def __init__(self, params: QuadParams, offsets: Mapping[int, Sequence[float] | np.ndarray],
                  config: FollowerMpcConfig = FollowerMpcConfig(), accel_box: AccelBox | None = None, *,
                  slots: int = DEFAULT_SLOTS, cache_dir: str | None = None, sysid: int | None = None) -> None:
-        """``slots``: how many neighbours the compiled step data takes per solve (more: it is
-        rebuilt for them). ``cache_dir``: where its compiled function is kept (default:
-        vehicles.compiled's). ``sysid``: the follower's own, left out of ``solve``'s ``others``."""
+        """``slots``: how many vehicles (neighbours, then others within reach) the compiled
+        step data takes per solve (it is rebuilt when the neighbours and ``max_vehicles``
+        need more; more others are pre-filtered to the nearest). ``cache_dir``: where its
+        compiled function is kept (default: vehicles.compiled's). ``sysid``: the follower's
+        own, left out of ``solve``'s ``others``."""
         if not isinstance(config, FollowerMpcConfig):
             raise ValueError(f"config must be a FollowerMpcConfig, got {type(config).__name__}")
         if isinstance(slots, bool) or not isinstance(slots, int) or slots < 1:
@@ -315,7 +317,6 @@ class FollowerMpc:
         self._phi, self._gamma = phi.reshape(-1, self._nx), gamma.reshape(-1, 3 * n)
         self._sx = phi[1:, 0:3, :].reshape(3 * n, self._nx)  # own positions h = 1..N
         self._su = gamma[1:, 0:3, :].reshape(3 * n, 3 * n)
-        self._su3 = self._su.reshape(n, 3, 3 * n)
         self._a, self._b = transition_matrices(t, config.discretisation)  # neighbours: the double integrator
         self._w = np.repeat(np.r_[np.full(n - 1, config.q), config.p], 3)
         sz, az = phi[1:, 2, :], gamma[1:, 2, :]
@@ -358,7 +359,8 @@ class FollowerMpc:
                       config.v_xy_max_m_s, config.v_z_max_m_s, sep.enabled, sep.slack_l1, sep.max_vehicles,
                       tuple(self.box.lower), tuple(self.box.upper))
         self._cache_dir = cache_dir
-        self._data = StepData(self._matrices, slots, self._spec, cache_dir)
+        self._slots = slots
+        self._data: StepData  # (built by _apply_offsets)
         self._live: FollowerMpcConfig | None = None  # the config whose live numbers the buffers hold
         self._own = () if sysid is None else (int(sysid),)
         self._paths_spec: tuple = ()  # (set with the live numbers)
@@ -377,11 +379,7 @@ class FollowerMpc:
         self._solver_free = self._solver if not self._n_sep else make_dense_solver(
             config.backend, self._hessian(), q0, self._amat[:4 * n], self._lb, self._ub, lower[:4 * n],
             upper[:4 * n], settings)
-        self._data.bind_bounds(self._solver.row_lower, self._solver.row_upper)  # written in place
-        # The separation rows go straight into A's block and the back-end's row bounds.
-        self._sep_rows = SeparationRows(self._su3, self._d_safe, sep, self._amat[4 * n:],
-                                        self._solver.row_lower[4 * n:], cache_dir) if self._n_sep else None
-        self._rows_active = False  # the separation block of A holds rows
+        self._bind_data()
         self._maps: dict[tuple[int, int], np.ndarray] = {}  # (age, plan rows) -> path map, live config's
         self._last_plan: np.ndarray | None = None
         self._last_x0: np.ndarray | None = None
@@ -393,11 +391,16 @@ class FollowerMpc:
         n_nb = len(offsets)
         g = 2.0 * n_nb * self._su.T * self._w  # 2 n Su^T W
         self._g_su = g @ self._su
-        if n_nb >= self._data.slots:  # every neighbour needs a slot of the compiled step data
-            self._data = StepData(self._matrices, 1 << n_nb.bit_length(), self._spec, self._cache_dir)
+        # Every neighbour needs a slot of the compiled step data, and max_vehicles others too.
+        need = n_nb + (self._n_sep // (2 * self._built.horizon))
+        if not hasattr(self, "_data") or need > self._data.slots:
+            slots = self._slots if need <= self._slots else 1 << need.bit_length()
+            self._data = StepData(self._matrices, slots, self._spec, self._cache_dir)
             self._live = None
             if hasattr(self, "_solver"):
-                self._data.bind_bounds(self._solver.row_lower, self._solver.row_upper)
+                self._bind_data()
+        self._coop: Collection[int] | None = None  # the shares of the neighbours' slots: rewritten
+        self._place: tuple | None = None  # others' placement in the slots (_place_others): redone
         d = self._data
         d.weights[:] = 0.0
         d.weights[:n_nb] = 1.0 / n_nb
@@ -405,6 +408,15 @@ class FollowerMpc:
         d.par[3] = n_nb
         self._offsets = offsets
         self._neighbour_ids = list(offsets)
+
+    def _bind_data(self) -> None:
+        """Point the step data's outputs at the back-end's row bounds and A's separation rows."""
+        d = self._data
+        d.bind_bounds(self._solver.row_lower, self._solver.row_upper)  # written in place
+        if d.has_rows:
+            d.bind_block(self._amat[4 * self._built.horizon:])
+            keep_right = self._built.separation.keep_right_rad
+            d.sep[:3] = (self._d_safe, math.cos(keep_right), math.sin(keep_right))
 
     def _hessian(self) -> np.ndarray:
         n3 = 3 * self._built.horizon
@@ -532,8 +544,7 @@ class FollowerMpc:
             raise ValueError(f"x_tr must be (6,) [p, v], got {x_tr!r}")
         x[:6] = xt
         paths, maps, t_s = d.paths, self._maps, self._built.sample_s
-        k = 0
-        for j in self._neighbour_ids:
+        for slot, j in enumerate(self._neighbour_ids):
             data = neighbours.get(j)
             if data is None or data.sysid != j:
                 self._check_state(x, x_tr, lag_state)  # a bad state is named first
@@ -544,22 +555,29 @@ class FollowerMpc:
             m = maps.get((age, data.u_plan.shape[0]))
             if m is None:
                 m = self._path_map(age, data.u_plan.shape[0])
-            m.dot(data.flat, out=paths[k])
-            k += 1
+            m.dot(data.flat, out=paths[slot])
+        k = len(self._neighbour_ids)
+        slot_ids = self._neighbour_ids  # the sysid in each slot in use
+        if self._n_sep:
+            if cooperative is not self._coop:
+                self._share_neighbours(cooperative)
+            if others:
+                slot_ids, k = self._place_others(others, now_s, cooperative)
         d.par[5] = k
-        d.trigger()  # q, and the row bounds straight into the back-end's arrays
-        if not math.isfinite(d.scalars[0]):  # the sum of x0, q and the bounds (nothing has been sent)
+        d.trigger()  # q, the row bounds and the separation rows, straight into the back-end's arrays
+        if not math.isfinite(d.finite[0]):  # the sum of x0, q and the bounds (nothing has been sent)
             self._check_state(x, x_tr, lag_state)
             raise ValueError(f"follower {list(self._offsets)}: the QP's data overflows (state {x_tr!r})")
         used: tuple[int, ...] = ()
-        a_new = None
-        if self._n_sep:
-            near = self._near_others(others, now_s)
-            if d.scalars[1] < self._reach2 or near is not None or self._rows_active:
-                used, a_new = self._separation(k, near, cooperative)
-        if self._rows_active or self._solver_free is self._solver:
+        if self._solver_free is self._solver:  # no separation rows
             solver = self._solver
-            solver.update_rows(d.q, a_new)
+            solver.update_rows(d.q)
+        elif d.used[0]:
+            pick = d.pick
+            used = (slot_ids[int(pick[0])],) if d.used[0] == 1.0 else \
+                tuple([slot_ids[int(i)] for i in pick[:int(d.used[0])]])
+            solver = self._solver
+            solver.update_rows(d.q, self._amat)
         else:
             solver = self._solver_free  # (A's separation block is empty: not sent, the rows not carried)
             m4 = 4 * self._built.horizon
@@ -570,15 +588,78 @@ class FollowerMpc:
         x0 = x.copy()
         n = self._built.horizon
         if sol.status is QpStatus.SOLVED:  # the common case, in short (finite data: a finite solution)
-            plan = np.minimum(np.maximum(sol.x[:3 * n].reshape(n, 3), self._box_lo), self._box_hi)
+            plan = sol.x[:3 * n].reshape(n, 3)  # (the back-end's fresh array: clipped in place)
+            np.maximum(plan, self._box_lo, out=plan)
+            np.minimum(plan, self._box_hi, out=plan)
             self._last_plan, self._failures = plan, 0
-            d.last[:] = plan.ravel()
+            d.last[:] = plan.reshape(-1)
             self._last_x0, self._last_applied = x0, plan
             slack = float(sol.x[3 * n]) if self._nz > 3 * n else 0.0
             return FollowerMpcResult(plan[0], plan, FollowerMpcStatus.SOLVED, FollowerFallback.NONE,
                                      sol.iterations, sol.solve_time_s, slack if slack > 0.0 else 0.0, used,
                                      x0, self._mfull)
         return self._result(sol, x0, used)
+
+    def _share_neighbours(self, cooperative: Collection[int]) -> None:
+        """Each neighbour's part of the separation in its slot (1/2: it avoids too); kept while
+        the same immutable ``cooperative`` comes again."""
+        nb = len(self._neighbour_ids)
+        self._data.share[:nb] = [0.5 if j in cooperative else 1.0 for j in self._neighbour_ids]
+        self._coop = cooperative if isinstance(cooperative, (tuple, frozenset)) else None
+        self._place = None  # (the others' shares too)
+
+    def _placement(self, ids: np.ndarray, cooperative: Collection[int]) -> tuple:
+        """Where the vehicles ``ids`` (an OtherPaths') go in the slots: (their key, the rows
+        of those kept from, the slots' sysids, whether they fit, the runs (slots, rows) to copy)."""
+        d, nb = self._data, len(self._neighbour_ids)
+        out = {*self._neighbour_ids, *self._own}
+        rows = np.array([r for r, j in enumerate(ids.tolist()) if j not in out], dtype=np.intp)
+        fits = rows.size <= d.slots - nb
+        slot_ids, runs = [], []
+        if fits:
+            slot_ids = [*self._neighbour_ids, *ids[rows].tolist()]
+            d.share[nb:nb + rows.size] = [0.5 if j in cooperative else 1.0 for j in slot_ids[nb:]]
+            start = 0
+            for i in range(1, rows.size + 1):
+                if i == rows.size or rows[i] != rows[i - 1] + 1:
+                    runs.append((slice(nb + start, nb + i), slice(int(rows[start]), int(rows[i - 1]) + 1)))
+                    start = i
+        self._place = (ids.tobytes(), rows, slot_ids, fits, runs)
+        return self._place
+
+    def _place_others(self, others: Mapping[int, NeighbourData] | OtherPaths, now_s: float | None,
+                      cooperative: Collection[int]) -> tuple[list[int], int]:
+        """Put the vehicles of ``others`` (not neighbours, not the follower itself) into the
+        slots after the neighbours', with their shares; returns the sysids of the slots and how
+        many are in use. More of them than free slots: only the nearest within reach (by their
+        smallest squared distance to the linearisation path over h = 1..N), in their order."""
+        if not isinstance(others, OtherPaths):
+            others = self.predict_others(others, now_s)
+        elif others.spec != self._paths_spec:
+            raise ValueError(f"others were predicted for {others.spec}, this follower predicts {self._paths_spec}")
+        d, ids, nb = self._data, others.ids, len(self._neighbour_ids)
+        key = ids.tobytes()
+        place = self._place
+        if place is None or place[0] != key:  # (a new set of vehicles: once per run, as a rule)
+            place = self._placement(ids, cooperative)
+        if place[3]:  # all in the free slots: copied as runs of consecutive rows
+            paths, dst = others.paths, d.paths3
+            for to, of in place[4]:
+                dst[to] = paths[of]
+            return place[2], place[1].size + nb
+        rows = place[1]
+        flat = others.paths.reshape(ids.size, -1)
+        d.par[5] = nb
+        d.trigger()  # (p_lin)
+        gap = others.paths[rows, 1:] - d.p_lin[1:]
+        d2 = np.minimum.reduce(np.einsum("vhk,vhk->vh", gap, gap), axis=1)
+        idx = (d2 < self._reach2).nonzero()[0]
+        if idx.size > d.slots - nb:
+            idx = np.sort(idx[np.argsort(d2[idx], kind="stable")[:d.slots - nb]])
+        chosen = ids[rows[idx]].tolist()
+        np.take(flat, rows[idx], axis=0, out=d.paths[nb:nb + idx.size])
+        d.share[nb:nb + idx.size] = [0.5 if j in cooperative else 1.0 for j in chosen]
+        return [*self._neighbour_ids, *chosen], nb + idx.size
 
     def _check_state(self, x: np.ndarray, x_tr: object, lag_state: object) -> None:
         if not np.all(np.isfinite(x)):
@@ -592,6 +673,8 @@ class FollowerMpc:
             self._maps.clear()  # the neighbours' path maps depend on both
         self._data.par[4] = cfg.z_min_m
         self._reach2 = (self._d_safe + cfg.separation.range_m) ** 2
+        if self._data.has_rows:
+            self._data.sep[3] = self._reach2
         self._paths_spec = (self._built.horizon, self._built.sample_s, self._built.discretisation, cfg.info,
                             cfg.prediction, cfg.separation.max_age_s)
         self._live = cfg
@@ -620,55 +703,3 @@ class FollowerMpc:
         self._last_x0, self._last_applied = x0, plan
         return FollowerMpcResult(plan[0], plan, status, fallback, sol.iterations, sol.solve_time_s, max(0.0, slack),
                                  used, x0, self._mfull)
-
-    def _near_others(self, others: Mapping[int, NeighbourData] | OtherPaths | None,
-                     now_s: float | None) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        """The vehicles of ``others`` (not neighbours) whose paths come within reach, nearest
-        first, at most ``max_vehicles`` of them: (sysids, paths, smallest squared distance to
-        the linearisation path over h = 1..N); None if none."""
-        if not others:
-            return None
-        if not isinstance(others, OtherPaths):
-            others = self.predict_others(others, now_s)
-        elif others.spec != self._paths_spec:
-            raise ValueError(f"others were predicted for {others.spec}, this follower predicts {self._paths_spec}")
-        rows = others.rows
-        out = {r for j in (*self._neighbour_ids, *self._own) if (r := rows.get(j)) is not None}
-        if len(out) >= len(rows):  # every one a neighbour or the follower itself
-            return None
-        gap = others.paths[:, 1:] - self._data.p_lin[1:]
-        # (the ufunc methods themselves: .min() and flatnonzero() add Python wrappers per step)
-        d2 = np.minimum.reduce(np.einsum("vhk,vhk->vh", gap, gap), axis=1)
-        for r in out:  # kept from as neighbours (or the follower itself); (a few: no fancy index)
-            d2[r] = math.inf
-        idx = (d2 < self._reach2).nonzero()[0]
-        if not idx.size:
-            return None
-        idx = idx[np.argsort(d2[idx], kind="stable")[:self.config.separation.max_vehicles]]
-        return others.ids[idx], others.paths[idx], d2[idx]
-
-    def _separation(self, count: int, near_others: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
-                    cooperative: Collection[int]) -> tuple[tuple[int, ...], np.ndarray | None]:
-        """Fill the separation rows when a vehicle is in range (the first ``count``
-        neighbours' slots, ``near_others``); returns the vehicles used and the new A (None:
-        unchanged)."""
-        d, n = self._data, self._built.horizon
-        used: tuple[int, ...] = ()
-        if (d.scalars[1] < self._reach2 or near_others is not None) and self._sep_rows is not None:
-            ids = self._neighbour_ids[:count]
-            paths = list(d.paths[:count].reshape(count, n + 1, 3))
-            d2 = list(d.d2[:count])
-            if near_others is not None:
-                near_ids, near_paths, near_d2 = near_others
-                ids = ids + [int(j) for j in near_ids]
-                paths += list(near_paths)
-                d2 += list(near_d2)
-            chosen = self._sep_rows(d.p_lin, paths, np.array(d2), [0.5 if j in cooperative else 1.0 for j in ids],
-                                    d.p_free)  # (writes A's block and the rows' bounds)
-            used = tuple(ids[i] for i in chosen)
-        if not used and not self._rows_active:
-            return (), None
-        if not used:
-            self._amat[4 * n:, :-1] = 0.0
-        self._rows_active = bool(used)
-        return used, self._amat

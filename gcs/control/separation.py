@@ -35,7 +35,8 @@ import numpy as np
 
 from vehicles.compiled import BufferCall, compiled_cached
 
-__all__ = ["SeparationConfig", "default_d_safe_m", "separation_rows", "SeparationRows"]
+__all__ = ["SeparationConfig", "default_d_safe_m", "separation_rows", "SeparationRows", "rows_expr",
+           "rows_geometry", "row_function"]
 
 _SAFE_ARM_LENGTHS = 4.0
 
@@ -74,23 +75,19 @@ class SeparationConfig:
             raise ValueError(f"SeparationConfig.max_vehicles must be an int >= 1, got {self.max_vehicles!r}")
 
 
-def _rows_function(n: int, k: int, name: str) -> cs.Function:
-    """The rows of :func:`separation_rows` for k chosen vehicles, with the slack's column:
-    (p_lin, paths, share, active, p_free, su_t, par) -> (block, lower). ``paths`` column j
-    is vehicle j's (N+1, 3) path (a C-ordered (k, 3N+3) array), ``su_t`` Su transposed
-    (what a C-ordered Su (3N, 3N) reads as), ``par`` = [d_safe, cos, sin] of keep-right;
-    ``block`` is the (2kN, 3N+1) rows transposed (C-ordered rows), inactive vehicles' rows
-    0 but for the slack with lower bound -1e30."""
-    n3 = 3 * n
-    p_lin = cs.SX.sym("p_lin", n3 + 3)
-    paths = cs.SX.sym("paths", n3 + 3, k)
-    share, active = cs.SX.sym("share", k), cs.SX.sym("active", k)
-    p_free = cs.SX.sym("p_free", n3)
-    su_t = cs.SX.sym("su_t", n3, n3)
-    par = cs.SX.sym("par", 3)
+def rows_geometry(p_lin: cs.SX, paths: cs.SX, share: cs.SX, active: cs.SX, p_free: cs.SX,
+                  par: cs.SX) -> tuple[cs.SX, cs.SX]:
+    """The normals and lower bounds of :func:`separation_rows` for the k columns of
+    ``paths``, as casadi expressions: (normals (3, 2kN), each row's n; lower (2kN)).
+
+    ``paths`` column j is vehicle j's (N+1, 3) path (stage-major), ``share``/``active`` per
+    column, ``p_lin`` (3N+3) and ``p_free`` (3N) as in :func:`separation_rows`, ``par`` =
+    [d_safe, cos, sin] of keep-right; an inactive column's rows get lower bound -1e30.
+    Vehicle j's rows are 2N j .. 2N (j + 1): stages h = 1..N with n_h, then with n_{h-1}."""
+    n = (p_lin.shape[0] - 3) // 3
     d_safe, c, s = par[0], par[1], par[2]
-    cols, lows = [], []
-    for j in range(k):
+    normals, lows = [], []
+    for j in range(paths.shape[1]):
         rot = []
         for h in range(n + 1):
             d = [p_lin[3 * h + i] - paths[3 * h + i, j] for i in range(3)]
@@ -102,15 +99,49 @@ def _rows_function(n: int, k: int, name: str) -> cs.Function:
         for first in (True, False):  # stage h with n_h, then with n_{h-1}
             for h in range(1, n + 1):
                 nr = rot[h] if first else rot[h - 1]
-                row = nr[0] * su_t[:, 3 * (h - 1)] + nr[1] * su_t[:, 3 * (h - 1) + 1] + nr[2] * su_t[:, 3 * (h - 1) + 2]
-                cols.append(cs.vertcat(active[j] * row, 1.0))
+                normals.append(cs.vertcat(*nr))
                 pj = [paths[3 * h + i, j] for i in range(3)]
                 gap = [pj[i] + (1.0 - share[j]) * (p_lin[3 * h + i] - pj[i]) - p_free[3 * (h - 1) + i]
                        for i in range(3)]
                 bound = share[j] * d_safe + nr[0] * gap[0] + nr[1] * gap[1] + nr[2] * gap[2]
                 lows.append(cs.if_else(active[j] > 0.5, bound, -1e30))
-    return cs.Function(name, [p_lin, paths, share, active, p_free, su_t, par],
-                       [cs.horzcat(*cols), cs.vertcat(*lows)],
+    return cs.horzcat(*normals), cs.vertcat(*lows)
+
+
+def row_function(n: int) -> cs.Function:
+    """One separation row of stage h with the slack's column: (n (3), Su_h' (3N, 3), active)
+    -> [active n . Su_h, 1] (3N + 1), Su_h the positions' sensitivity at h (3 x 3N)."""
+    nr, su_h, act = cs.SX.sym("n", 3), cs.SX.sym("su_h", 3 * n, 3), cs.SX.sym("active")
+    row = nr[0] * su_h[:, 0] + nr[1] * su_h[:, 1] + nr[2] * su_h[:, 2]
+    return cs.Function(f"separation_row_n{n}", [nr, su_h, act], [cs.vertcat(act * row, 1.0)],
+                       ["n", "su_h", "active"], ["row"])
+
+
+def rows_expr(p_lin: cs.SX, paths: cs.SX, share: cs.SX, active: cs.SX, p_free: cs.SX, su_t: cs.SX,
+              par: cs.SX) -> tuple[cs.SX, cs.SX]:
+    """:func:`rows_geometry` with the rows themselves: (block (3N+1, 2kN), the rows with the
+    slack's column transposed; lower (2kN)); ``su_t`` is Su transposed (what a C-ordered Su
+    (3N, 3N) reads as); an inactive column's rows are 0 but for the slack."""
+    n = (p_lin.shape[0] - 3) // 3
+    normals, lows = rows_geometry(p_lin, paths, share, active, p_free, par)
+    row = row_function(n)
+    cols = [row(normals[:, 2 * n * j + h], su_t[:, 3 * (h % n):3 * (h % n) + 3], active[j])
+            for j in range(paths.shape[1]) for h in range(2 * n)]
+    return cs.horzcat(*cols), lows
+
+
+def _rows_function(n: int, k: int, name: str) -> cs.Function:
+    """:func:`rows_expr` for k vehicles as a function (p_lin, paths, share, active, p_free,
+    su_t, par) -> (block, lower), ``paths`` a C-ordered (k, 3N+3) array."""
+    n3 = 3 * n
+    p_lin = cs.SX.sym("p_lin", n3 + 3)
+    paths = cs.SX.sym("paths", n3 + 3, k)
+    share, active = cs.SX.sym("share", k), cs.SX.sym("active", k)
+    p_free = cs.SX.sym("p_free", n3)
+    su_t = cs.SX.sym("su_t", n3, n3)
+    par = cs.SX.sym("par", 3)
+    block, lower = rows_expr(p_lin, paths, share, active, p_free, su_t, par)
+    return cs.Function(name, [p_lin, paths, share, active, p_free, su_t, par], [block, lower],
                        ["p_lin", "paths", "share", "active", "p_free", "su_t", "par"], ["block", "lower"])
 
 
