@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import casadi as cs
 import numpy as np
 
-from gcs.control.separation import row_function, rows_geometry
+from gcs.control.separation import vehicle_rows_function
 from vehicles.compiled import BufferCall, compiled_cached
 
 __all__ = ["StepMatrices", "StepData", "PAR_SIZE", "SEP_SIZE"]
@@ -130,23 +130,23 @@ def _function(m: StepMatrices, slots: int, name: str) -> cs.Function:
         shares.append(sum((cs.if_else(sel[j], share[j], 0.0) for j in range(1, slots)),
                           cs.if_else(sel[0], share[0], 0.0)))
         pick.append(sum((sel[j] * j for j in range(1, slots)), cs.SX(0.0)))
-    active = cs.vertcat(*[count > r for r in range(k)])
-    normals, sep_lower = rows_geometry(p_lin, cs.horzcat(*picked), cs.vertcat(*shares), active, p_free, sep[0:3])
-    lower = cs.vertcat(lower[:4 * n], sep_lower)
-    outs[1] = lower
-    outs += [cs.sum1(x0) + cs.sum1(q) + cs.sum1(lower) + cs.sum1(upper), normals, active, cs.vertcat(*pick),
-             cs.fmin(count, k)]
-    base = cs.Function(f"{name}_base", [*ins, share, sep], outs)
-    # The rows n . Su_h, one stage per call of a small function (a loop in C, not 2KN (3N)
-    # lines of straight code: the step's time is mostly fetching its instructions).
+    finite = cs.sum1(x0) + cs.sum1(q) + cs.sum1(lower[:4 * n]) + cs.sum1(upper)
+    base = cs.Function(f"{name}_base", [*ins, share, sep],
+                       [q, lower[:4 * n], upper, p_lin, p_free, cs.vertcat(*d2), finite, cs.horzcat(*picked),
+                        cs.vertcat(*shares), cs.vertcat(*pick), cs.fmin(count, k)])
+    # Each rank's rows only when it is in use (a casadi conditional: the step's time is mostly
+    # fetching instructions and data, and most steps constrain one vehicle at most).
     sym = [cs.MX.sym(nm, base.sparsity_in(i)) for i, nm in enumerate([*names, "share", "sep"])]
     su_t = cs.MX.sym("su_t", n3, n3)
     res = base(*sym)
-    stages = row_function(n).map(f"{name}_rows", "serial", n, [2], [])
-    block = cs.horzcat(*[stages(res[7][:, (2 * j + half) * n:(2 * j + half + 1) * n], su_t, res[8][j])
-                         for j in range(k) for half in (0, 1)])
-    return cs.Function(name, [*sym, su_t], [*res[:7], block, res[9], res[10]], [*names, "share", "sep", "su_t"],
-                       [*out_names, "block", "pick", "used"])
+    rows = vehicle_rows_function(n)
+    per_rank = [rows(res[10] > r, res[3], res[7][:, r], res[8][r], res[4], su_t, sym[6][0:3]) for r in range(k)]
+    lower_all = cs.vertcat(res[1], *[lo for _, lo in per_rank])
+    finite_all = res[6] + sum(cs.sum1(lo) for _, lo in per_rank)
+    return cs.Function(name, [*sym, su_t],
+                       [res[0], lower_all, res[2], res[3], res[4], res[5], finite_all,
+                        cs.horzcat(*[blk for blk, _ in per_rank]), res[9], res[10]],
+                       [*names, "share", "sep", "su_t"], [*out_names, "block", "pick", "used"])
 
 
 class StepData:

@@ -36,7 +36,7 @@ import numpy as np
 from vehicles.compiled import BufferCall, compiled_cached
 
 __all__ = ["SeparationConfig", "default_d_safe_m", "separation_rows", "SeparationRows", "rows_expr",
-           "rows_geometry", "row_function"]
+           "rows_geometry", "row_function", "vehicle_rows_function"]
 
 _SAFE_ARM_LENGTHS = 4.0
 
@@ -128,6 +128,24 @@ def rows_expr(p_lin: cs.SX, paths: cs.SX, share: cs.SX, active: cs.SX, p_free: c
     cols = [row(normals[:, 2 * n * j + h], su_t[:, 3 * (h % n):3 * (h % n) + 3], active[j])
             for j in range(paths.shape[1]) for h in range(2 * n)]
     return cs.horzcat(*cols), lows
+
+
+def vehicle_rows_function(n: int) -> cs.Function:
+    """The rows of one vehicle, computed only when it is constrained: (active, p_lin, path,
+    share, p_free, su_t, par) -> (block (3N+1, 2N), lower (2N)) as :func:`rows_expr`'s for
+    one column, ``active`` 0 giving the empty rows (0 but the slack, lower bound -1e30)
+    without computing them (a casadi conditional)."""
+    n3 = 3 * n
+    sym = [cs.SX.sym("p_lin", n3 + 3), cs.SX.sym("path", n3 + 3), cs.SX.sym("share"), cs.SX.sym("p_free", n3),
+           cs.SX.sym("su_t", n3, n3), cs.SX.sym("par", 3)]
+    p_lin, path, share, p_free, su_t, par = sym
+    names, outs = ["p_lin", "path", "share", "p_free", "su_t", "par"], ["block", "lower"]
+    block, lower = rows_expr(p_lin, path, share, cs.SX(1.0), p_free, su_t, par)
+    rows = cs.Function(f"separation_vehicle_n{n}", sym, [block, lower], names, outs)
+    empty = cs.Function(f"separation_none_n{n}", sym,
+                        [cs.vertcat(cs.SX.zeros(n3, 2 * n), cs.SX.ones(1, 2 * n)), cs.SX.ones(2 * n) * -1e30],
+                        names, outs)
+    return cs.Function.conditional(f"separation_if_n{n}", [empty], rows)
 
 
 def _rows_function(n: int, k: int, name: str) -> cs.Function:
