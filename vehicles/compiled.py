@@ -183,6 +183,14 @@ class BufferCall:
         for i, r in enumerate(self.res):
             self._buf.set_res(i, r.data)
 
+    def bind_arg(self, i: int, array: np.ndarray) -> None:
+        """Read argument ``i`` from ``array`` (float64, contiguous, its size) from now on (e.g.
+        another function's result: chained calls share their buffers)."""
+        if array.dtype != np.float64 or array.size != self.args[i].size or not array.flags.c_contiguous:
+            raise ValueError(f"{self.fn.name()}: argument {i} needs a contiguous float64 array of {self.args[i].size}")
+        self._buf.set_arg(i, array.data)
+        self.args[i] = array
+
     def bind_res(self, i: int, array: np.ndarray) -> None:
         """Write result ``i`` into ``array`` (float64, contiguous, its size) from now on."""
         if array.dtype != np.float64 or array.size != self.res[i].size or not array.flags.c_contiguous:

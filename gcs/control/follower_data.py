@@ -93,8 +93,8 @@ def _function(m: StepMatrices, slots: int, name: str) -> cs.Function:
     v_lo = cs.fmin(cs.DM(-m.v_max.ravel()) - v_free, cs.DM(m.dv_max_m.ravel()))
     dz_top = cs.fmin(cs.DM(m.dv_max_z), v_hi[2::3])
     z_lo = cs.fmin(par[4] - z_free, cs.mtimes(cs.DM(m.z_of_dv), dz_top) - m.z_margin_m)
-    lower = cs.vertcat(z_lo, v_lo, cs.DM.ones(m.n_sep) * -m.big)
-    upper = cs.vertcat(cs.DM.ones(n) * m.big, v_hi, cs.DM.ones(m.n_sep) * m.big)
+    lower = cs.vertcat(z_lo, v_lo)  # (the separation rows' bounds: _rows_function's)
+    upper = cs.vertcat(cs.DM.ones(n) * m.big, v_hi)
     # The linearisation path: now, then the last plan one sample on (its last stage held).
     shifted = cs.vertcat(last[3:], last[n3 - 3:])
     p_lin = cs.vertcat(x0[0:3], p_free + cs.mtimes(cs.DM(m.su), shifted))
@@ -108,51 +108,47 @@ def _function(m: StepMatrices, slots: int, name: str) -> cs.Function:
             best = cs.fmin(best, s)
         d2.append(best)
     ins, names = [x0, paths, weights, last, par], ["x0", "paths", "weights", "last", "par"]
-    outs = [q, lower, upper, p_lin, p_free, cs.vertcat(*d2)]
-    out_names = ["q", "lower", "upper", "p_lin", "p_free", "d2", "finite"]
     # Finite iff the state is and the data derived from it did not overflow (the bounds' +-big cancel).
-    if not m.n_sep:
-        outs.append(cs.sum1(x0) + cs.sum1(q) + cs.sum1(lower) + cs.sum1(upper))
-        return cs.Function(name, ins, outs, names, out_names)
-    # The separation: the K nearest slots in use within reach (ties: the lower slot), each
-    # picked by a masked sum, their normals and bounds (gcs.control.separation.rows_geometry).
-    share, sep = cs.SX.sym("share", slots), cs.SX.sym("sep", SEP_SIZE)
-    k = m.n_sep // (2 * n)
-    inr = [cs.logic_and(par[5] > j, d2[j] < sep[3]) for j in range(slots)]
-    rank = [sum((inr[i] * (d2[i] <= d2[j] if i < j else d2[i] < d2[j]) for i in range(slots) if i != j),
-                cs.SX(0.0)) for j in range(slots)]
-    count = sum(inr[1:], inr[0])
-    picked, shares, pick = [], [], []
-    for r in range(k):
-        sel = [cs.logic_and(inr[j], rank[j] == r) for j in range(slots)]
-        picked.append(sum((cs.if_else(sel[j], paths[:, j], 0.0) for j in range(1, slots)),
-                          cs.if_else(sel[0], paths[:, 0], 0.0)))
-        shares.append(sum((cs.if_else(sel[j], share[j], 0.0) for j in range(1, slots)),
-                          cs.if_else(sel[0], share[0], 0.0)))
-        pick.append(sum((sel[j] * j for j in range(1, slots)), cs.SX(0.0)))
-    finite = cs.sum1(x0) + cs.sum1(q) + cs.sum1(lower[:4 * n]) + cs.sum1(upper)
-    base = cs.Function(f"{name}_base", [*ins, share, sep],
-                       [q, lower[:4 * n], upper, p_lin, p_free, cs.vertcat(*d2), finite, cs.horzcat(*picked),
-                        cs.vertcat(*shares), cs.vertcat(*pick), cs.fmin(count, k)])
-    # Each rank's rows only when it is in use (a casadi conditional: the step's time is mostly
-    # fetching instructions and data, and most steps constrain one vehicle at most).
-    sym = [cs.MX.sym(nm, base.sparsity_in(i)) for i, nm in enumerate([*names, "share", "sep"])]
-    su_t = cs.MX.sym("su_t", n3, n3)
-    res = base(*sym)
-    rows = vehicle_rows_function(n)
-    per_rank = [rows(res[10] > r, res[3], res[7][:, r], res[8][r], res[4], su_t, sym[6][0:3]) for r in range(k)]
-    lower_all = cs.vertcat(res[1], *[lo for _, lo in per_rank])
-    finite_all = res[6] + sum(cs.sum1(lo) for _, lo in per_rank)
-    return cs.Function(name, [*sym, su_t],
-                       [res[0], lower_all, res[2], res[3], res[4], res[5], finite_all,
-                        cs.horzcat(*[blk for blk, _ in per_rank]), res[9], res[10]],
-                       [*names, "share", "sep", "su_t"], [*out_names, "block", "pick", "used"])
+    outs = [q, lower, upper, p_lin, p_free, cs.vertcat(*d2), cs.sum1(x0) + cs.sum1(q) + cs.sum1(lower) + cs.sum1(upper)]
+    out_names = ["q", "lower", "upper", "p_lin", "p_free", "d2", "finite"]
+    if m.n_sep:
+        # The separation's choice: the K nearest slots in use within reach (ties: the lower
+        # slot), as a 0/1 selection of the slots per rank (nearest first) and their indices.
+        sep = cs.SX.sym("sep", SEP_SIZE)
+        k = m.n_sep // (2 * n)
+        inr = [cs.logic_and(par[5] > j, d2[j] < sep[3]) for j in range(slots)]
+        rank = [sum((inr[i] * (d2[i] <= d2[j] if i < j else d2[i] < d2[j]) for i in range(slots) if i != j),
+                    cs.SX(0.0)) for j in range(slots)]
+        sel = [[cs.logic_and(inr[j], rank[j] == r) for j in range(slots)] for r in range(k)]
+        ins, names = [*ins, sep], [*names, "sep"]
+        outs += [cs.horzcat(*[cs.vertcat(*col) for col in sel]),
+                 cs.vertcat(*[sum((col[j] * j for j in range(1, slots)), cs.SX(0.0)) for col in sel]),
+                 cs.fmin(sum(inr[1:], inr[0]), k)]
+        out_names += ["sel", "pick", "used"]
+    return cs.Function(name, ins, outs, names, out_names)
+
+
+def _rows_function(n: int, slots: int, k: int, name: str) -> cs.Function:
+    """The separation rows of the step's choice: (used, sel, paths, share, p_lin, p_free,
+    su_t, sep) -> (block (3N+1, 2KN), lower (2KN)), each rank's rows computed only when it is
+    in use (gcs.control.separation.vehicle_rows_function)."""
+    n3 = 3 * n
+    used, sel, paths = cs.MX.sym("used"), cs.MX.sym("sel", slots, k), cs.MX.sym("paths", n3 + 3, slots)
+    share, p_lin, p_free = cs.MX.sym("share", slots), cs.MX.sym("p_lin", n3 + 3), cs.MX.sym("p_free", n3)
+    su_t, sep = cs.MX.sym("su_t", n3, n3), cs.MX.sym("sep", SEP_SIZE)
+    rows = vehicle_rows_function(n, slots)
+    per_rank = [rows(used > r, sel[:, r], paths, share, p_lin, p_free, su_t, sep[0:3]) for r in range(k)]
+    return cs.Function(name, [used, sel, paths, share, p_lin, p_free, su_t, sep],
+                       [cs.horzcat(*[b for b, _ in per_rank]), cs.vertcat(*[lo for _, lo in per_rank])],
+                       ["used", "sel", "paths", "share", "p_lin", "p_free", "su_t", "sep"], ["block", "lower"])
 
 
 class StepData:
     """The compiled step data of one follower, on fixed buffers (see the module doc).
 
     ``spec`` names what ``matrices`` were built from (the compiled function is cached under it).
+    With separation rows, ``rows()`` fills them for the last ``trigger``'s choice (a second
+    compiled function on the same buffers: most steps constrain no vehicle and skip it).
     """
 
     def __init__(self, matrices: StepMatrices, slots: int, spec: object, cache_dir: str | None = None) -> None:
@@ -171,17 +167,29 @@ class StepData:
         self.p_lin, self.p_free = res[3].reshape(n + 1, 3), res[4].reshape(n, 3)
         self.has_rows = bool(matrices.n_sep)
         if self.has_rows:
-            self.share, self.sep = args[5], args[6]
-            args[7][:] = matrices.su.ravel()  # C-ordered Su: read as Su' (column-major)
-            self.block, self.pick, self.used = res[7], res[8], res[9]
+            k = matrices.n_sep // (2 * n)
+            rname = f"follower_rows_n{n}_s{slots}_k{k}"
+            rfn, _ = compiled_cached(rname, (n, slots, k), lambda: _rows_function(n, slots, k, rname),
+                                     packages=("vehicles", "gcs.control"), cache_dir=cache_dir)
+            self._rows = BufferCall(rfn)
+            self.rows = self._rows.trigger
+            self.sep, self.pick, self.used = args[5], res[8], res[9]
+            for i, a in enumerate((res[9], res[7], args[1], None, res[3], res[4], None, args[5])):
+                if a is not None:  # the step's own buffers: nothing is copied
+                    self._rows.bind_arg(i, a)
+            self.share = self._rows.args[3]
+            self._rows.args[6][:] = matrices.su.ravel()  # C-ordered Su: read as Su' (column-major)
 
     def bind_bounds(self, lower: np.ndarray, upper: np.ndarray) -> None:
-        """Write ``lower``/``upper`` into these arrays from now on (a QP back-end's own row bounds)."""
-        self._call.bind_res(1, lower)
-        self._call.bind_res(2, upper)
-        self.lower, self.upper = lower, upper
+        """Write ``lower``/``upper`` into these arrays from now on (a QP back-end's own row
+        bounds, the separation rows' lower bounds after them)."""
+        m4 = self.lower.size
+        self._call.bind_res(1, lower[:m4])
+        self._call.bind_res(2, upper[:m4])
+        self.lower, self.upper = lower[:m4], upper[:m4]
+        if self.has_rows:
+            self._rows.bind_res(1, lower[m4:])
 
     def bind_block(self, block: np.ndarray) -> None:
         """Write the separation rows (2 K N, 3N + 1) into ``block`` from now on (A's own rows)."""
-        self._call.bind_res(7, block.reshape(-1))
-        self.block = block
+        self._rows.bind_res(0, block.reshape(-1))

@@ -573,6 +573,7 @@ class FollowerMpc:
             solver = self._solver
             solver.update_rows(d.q)
         elif d.used[0]:
+            d.rows()  # A's separation block and the rows' lower bounds
             pick = d.pick
             used = (slot_ids[int(pick[0])],) if d.used[0] == 1.0 else \
                 tuple([slot_ids[int(i)] for i in pick[:int(d.used[0])]])

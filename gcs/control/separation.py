@@ -130,22 +130,25 @@ def rows_expr(p_lin: cs.SX, paths: cs.SX, share: cs.SX, active: cs.SX, p_free: c
     return cs.horzcat(*cols), lows
 
 
-def vehicle_rows_function(n: int) -> cs.Function:
-    """The rows of one vehicle, computed only when it is constrained: (active, p_lin, path,
-    share, p_free, su_t, par) -> (block (3N+1, 2N), lower (2N)) as :func:`rows_expr`'s for
-    one column, ``active`` 0 giving the empty rows (0 but the slack, lower bound -1e30)
+def vehicle_rows_function(n: int, slots: int) -> cs.Function:
+    """The rows of one vehicle picked from ``slots``, computed only when one is picked:
+    (picked, sel, paths, share, p_lin, p_free, su_t, par) -> (block (3N+1, 2N), lower (2N)),
+    :func:`rows_expr`'s for the one column of ``paths`` (3N+3, slots) whose ``sel`` is 1 (its
+    ``share`` too); ``picked`` 0 gives the empty rows (0 but the slack, lower bound -1e30)
     without computing them (a casadi conditional)."""
     n3 = 3 * n
-    sym = [cs.SX.sym("p_lin", n3 + 3), cs.SX.sym("path", n3 + 3), cs.SX.sym("share"), cs.SX.sym("p_free", n3),
-           cs.SX.sym("su_t", n3, n3), cs.SX.sym("par", 3)]
-    p_lin, path, share, p_free, su_t, par = sym
-    names, outs = ["p_lin", "path", "share", "p_free", "su_t", "par"], ["block", "lower"]
-    block, lower = rows_expr(p_lin, path, share, cs.SX(1.0), p_free, su_t, par)
-    rows = cs.Function(f"separation_vehicle_n{n}", sym, [block, lower], names, outs)
-    empty = cs.Function(f"separation_none_n{n}", sym,
+    sym = [cs.SX.sym("sel", slots), cs.SX.sym("paths", n3 + 3, slots), cs.SX.sym("share", slots),
+           cs.SX.sym("p_lin", n3 + 3), cs.SX.sym("p_free", n3), cs.SX.sym("su_t", n3, n3), cs.SX.sym("par", 3)]
+    sel, paths, share, p_lin, p_free, su_t, par = sym
+    names, outs = ["sel", "paths", "share", "p_lin", "p_free", "su_t", "par"], ["block", "lower"]
+    path = sum((cs.if_else(sel[j], paths[:, j], 0.0) for j in range(1, slots)), cs.if_else(sel[0], paths[:, 0], 0.0))
+    part = sum((cs.if_else(sel[j], share[j], 0.0) for j in range(1, slots)), cs.if_else(sel[0], share[0], 0.0))
+    block, lower = rows_expr(p_lin, path, part, cs.SX(1.0), p_free, su_t, par)
+    rows = cs.Function(f"separation_vehicle_n{n}_s{slots}", sym, [block, lower], names, outs)
+    empty = cs.Function(f"separation_none_n{n}_s{slots}", sym,
                         [cs.vertcat(cs.SX.zeros(n3, 2 * n), cs.SX.ones(1, 2 * n)), cs.SX.ones(2 * n) * -1e30],
                         names, outs)
-    return cs.Function.conditional(f"separation_if_n{n}", [empty], rows)
+    return cs.Function.conditional(f"separation_if_n{n}_s{slots}", [empty], rows)
 
 
 def _rows_function(n: int, k: int, name: str) -> cs.Function:
