@@ -181,15 +181,14 @@ class StepData:
             self._rows.args[6][:] = matrices.su.ravel()  # C-ordered Su: read as Su' (column-major)
 
     def bind_bounds(self, lower: np.ndarray, upper: np.ndarray) -> None:
-        """Write ``lower``/``upper`` into these arrays from now on (a QP back-end's own row
-        bounds, the separation rows' lower bounds after them)."""
-        m4 = self.lower.size
-        self._call.bind_res(1, lower[:m4])
-        self._call.bind_res(2, upper[:m4])
-        self.lower, self.upper = lower[:m4], upper[:m4]
-        if self.has_rows:
-            self._rows.bind_res(1, lower[m4:])
+        """Write the bounds of the z and X_tr rows into ``lower``/``upper`` from now on (a QP
+        back-end's own row bounds, or their first 4N)."""
+        self._call.bind_res(1, lower)
+        self._call.bind_res(2, upper)
+        self.lower, self.upper = lower, upper
 
-    def bind_block(self, block: np.ndarray) -> None:
-        """Write the separation rows (2 K N, 3N + 1) into ``block`` from now on (A's own rows)."""
+    def bind_rows(self, block: np.ndarray, lower: np.ndarray) -> None:
+        """Write the separation rows (2 K N, 3N + 1) into ``block`` and their lower bounds into
+        ``lower`` from now on (A's own rows and the back-end's row bounds)."""
         self._rows.bind_res(0, block.reshape(-1))
+        self._rows.bind_res(1, lower)

@@ -411,10 +411,10 @@ class FollowerMpc:
 
     def _bind_data(self) -> None:
         """Point the step data's outputs at the back-end's row bounds and A's separation rows."""
-        d = self._data
-        d.bind_bounds(self._solver.row_lower, self._solver.row_upper)  # written in place
-        if d.has_rows:
-            d.bind_block(self._amat[4 * self._built.horizon:])
+        d, m4 = self._data, 4 * self._built.horizon
+        d.bind_bounds(self._solver_free.row_lower, self._solver_free.row_upper)  # written in place
+        if d.has_rows:  # (copied into the QP with the rows when they are used)
+            d.bind_rows(self._amat[m4:], self._solver.row_lower[m4:])
             keep_right = self._built.separation.keep_right_rad
             d.sep[:3] = (self._d_safe, math.cos(keep_right), math.sin(keep_right))
 
@@ -578,12 +578,12 @@ class FollowerMpc:
             used = (slot_ids[int(pick[0])],) if d.used[0] == 1.0 else \
                 tuple([slot_ids[int(i)] for i in pick[:int(d.used[0])]])
             solver = self._solver
+            m4 = d.lower.size
+            solver.row_lower[:m4] = d.lower
+            solver.row_upper[:m4] = d.upper
             solver.update_rows(d.q, self._amat)
         else:
             solver = self._solver_free  # (A's separation block is empty: not sent, the rows not carried)
-            m4 = 4 * self._built.horizon
-            solver.row_lower[:] = d.lower[:m4]
-            solver.row_upper[:] = d.upper[:m4]
             solver.update_rows(d.q)
         sol = solver.solve()
         x0 = x.copy()
