@@ -163,6 +163,8 @@ class StepData:
         self.x0, self.weights, self.last, self.par = args[0], args[2], args[3], args[4]
         self.paths = args[1].reshape(slots, 3 * n + 3)
         self.paths3 = args[1].reshape(slots, n + 1, 3)  # (the same, by stage)
+        self.path_rows = list(self.paths)  # (and each slot's row)
+        self.last2 = args[3].reshape(n, 3)  # (last by stage)
         self.q, self.lower, self.upper, self.d2, self.finite = res[0], res[1], res[2], res[5], res[6]
         self.p_lin, self.p_free = res[3].reshape(n + 1, 3), res[4].reshape(n, 3)
         self.has_rows = bool(matrices.n_sep)

@@ -339,7 +339,7 @@ class FollowerMpc:
         self._n_sep = 2 * sep.max_vehicles * n if sep.enabled else 0
         self._d_safe = (sep.d_safe_m if sep.d_safe_m is not None else default_d_safe_m(params.arm_m))
         nz = 3 * n + (1 if sep.enabled else 0)  # [U, separation slack]
-        self._nz = nz
+        self._nz, self._n3 = nz, 3 * n
         # Rows: z(h) (N) | v(h) (3N) | separation (K N).
         m = 4 * n + self._n_sep
         self._amat = np.zeros((m, nz))
@@ -543,7 +543,7 @@ class FollowerMpc:
         elif xt.shape != (6,):
             raise ValueError(f"x_tr must be (6,) [p, v], got {x_tr!r}")
         x[:6] = xt
-        paths, maps, t_s = d.paths, self._maps, self._built.sample_s
+        paths, maps, t_s = d.path_rows, self._maps, self._built.sample_s
         for slot, j in enumerate(self._neighbour_ids):
             data = neighbours.get(j)
             if data is None or data.sysid != j:
@@ -555,7 +555,7 @@ class FollowerMpc:
             m = maps.get((age, data.u_plan.shape[0]))
             if m is None:
                 m = self._path_map(age, data.u_plan.shape[0])
-            m.dot(data.flat, out=paths[slot])
+            m.dot(data.flat, paths[slot])
         k = len(self._neighbour_ids)
         slot_ids = self._neighbour_ids  # the sysid in each slot in use
         if self._n_sep:
@@ -572,11 +572,10 @@ class FollowerMpc:
         if self._solver_free is self._solver:  # no separation rows
             solver = self._solver
             solver.update_rows(d.q)
-        elif d.used[0]:
+        elif n_used := int(d.used[0]):
             d.rows()  # A's separation block and the rows' lower bounds
             pick = d.pick
-            used = (slot_ids[int(pick[0])],) if d.used[0] == 1.0 else \
-                tuple([slot_ids[int(i)] for i in pick[:int(d.used[0])]])
+            used = (slot_ids[int(pick[0])],) if n_used == 1 else tuple([slot_ids[int(i)] for i in pick[:n_used]])
             solver = self._solver
             m4 = d.lower.size
             solver.row_lower[:m4] = d.lower
@@ -587,15 +586,15 @@ class FollowerMpc:
             solver.update_rows(d.q)
         sol = solver.solve()
         x0 = x.copy()
-        n = self._built.horizon
         if sol.status is QpStatus.SOLVED:  # the common case, in short (finite data: a finite solution)
-            plan = sol.x[:3 * n].reshape(n, 3)  # (the back-end's fresh array: clipped in place)
+            n3 = self._n3
+            plan = sol.x[:n3].reshape(-1, 3)  # (the back-end's fresh array: clipped in place)
             np.maximum(plan, self._box_lo, out=plan)
             np.minimum(plan, self._box_hi, out=plan)
             self._last_plan, self._failures = plan, 0
-            d.last[:] = plan.reshape(-1)
+            d.last2[...] = plan
             self._last_x0, self._last_applied = x0, plan
-            slack = float(sol.x[3 * n]) if self._nz > 3 * n else 0.0
+            slack = float(sol.x[n3]) if self._nz > n3 else 0.0
             return FollowerMpcResult(plan[0], plan, FollowerMpcStatus.SOLVED, FollowerFallback.NONE,
                                      sol.iterations, sol.solve_time_s, slack if slack > 0.0 else 0.0, used,
                                      x0, self._mfull)
