@@ -153,3 +153,33 @@ def test_others_predicted_once_give_the_same_solve_as_the_mapping():
     other = FollowerMpc(PAPER_QUAD, {1: [4.0, 20.0, 0.0]}, _cfg(max_age_s=0.5))
     with pytest.raises(ValueError, match="predicted"):
         other.solve(x0, lead, others=paths)
+
+
+@pytest.mark.parametrize("slots", [4, 16])  # 4: more others than free slots (pre-filtered); 16: all fit
+def test_the_step_data_chooses_and_fills_the_rows_as_separation_rows_does(slots):
+    """The compiled step's choice (nearest within reach first, ties to the earlier vehicle:
+    the neighbours, then ``others`` in order) and the rows it writes into A are
+    separation_rows' for the same paths."""
+    lead = {1: _still(1, [0.5, 0.2, 2.0])}
+    spots = {4: [1.5, 0.3, 2.0], 5: [0.0, 1.2, 2.0], 6: [9.0, 0.0, 2.0], 7: [0.0, 1.2, 2.0], 8: [-1.6, -0.5, 2.0],
+             9: [0.2, -1.9, 2.0]}  # 6 out of reach; 5 and 7 tie for the third place: 5 has it
+    others = {j: _still(j, p) for j, p in spots.items()}
+    coop = frozenset({5, 8})
+    mpc = FollowerMpc(PAPER_QUAD, {1: [4.0, 20.0, 0.0]}, _cfg(), slots=slots, sysid=3)
+    x0 = np.array([0.0, 0.0, 2.0, 0.3, 0.0, 0.0])
+    for step in range(2):  # (the second with a linearisation path from the first plan)
+        res = mpc.solve(x0, lead, others={**others, 3: _still(3, x0[:3])}, cooperative=coop)
+        d = mpc._data
+        ids = [1, *others]
+        paths = [mpc.predict_others(lead).paths[0], *mpc.predict_others(others).paths]
+        share = np.array([0.5 if j in coop else 1.0 for j in ids])
+        rows, lower, used = separation_rows(d.p_lin, paths, share, mpc._su.reshape(N, 3, 3 * N), d.p_free, D_SAFE,
+                                            SeparationConfig())
+        assert res.separation_vehicles == tuple(ids[i] for i in used) and len(used) == 3
+        if step == 0:
+            assert res.separation_vehicles == (1, 4, 5)
+        m = 2 * N * len(used)
+        np.testing.assert_array_equal(mpc._amat[4 * N:4 * N + m, :-1], rows)
+        np.testing.assert_array_equal(mpc._solver.row_lower[4 * N:4 * N + m], lower)
+        assert np.all(mpc._amat[4 * N + m:, :-1] == 0.0)
+        x0 = res.x_pred[1].copy()
