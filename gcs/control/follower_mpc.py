@@ -63,7 +63,7 @@ log = logging.getLogger(__name__)
 _Z_MARGIN_M = 0.01  # how far below the reachable height the relaxed z bound sits
 _V_MARGIN_M_S = 1e-3  # how far outside the full-brake velocity a relaxed speed bound sits
 _BIG = 1e30  # infinity for both back-ends (osqp's OSQP_INFTY)
-DEFAULT_SLOTS = 8  # neighbours per solve the compiled step data takes (more: rebuilt for them)
+DEFAULT_SLOTS = 8  # vehicles per solve the compiled step data takes: neighbours, then others to keep d_safe from
 
 
 class NeighbourPrediction(enum.Enum):
