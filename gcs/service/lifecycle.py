@@ -252,7 +252,7 @@ def sample(svc: FormationService, after_s: float, t_k: float) -> dict[int, Vehic
         except LinkTimeout:
             if (snap := link.telemetry()) is not None:
                 snaps[s] = snap
-                svc.timing.late_samples += 1
+                svc.timing.sample_lost()
         except LinkError as e:
             vehicle_lost(svc, s, str(e))
     return snaps
@@ -282,7 +282,7 @@ def _lockstep_sample(svc: FormationService, link: MavlinkLink, after_s: float) -
             stamp, still_since = now_stamp, now
         elif (now - still_since > LOCKSTEP_SAMPLE_WAIT_WALL_S and link.last_rx_wall_s > still_since
               and (snap := link.telemetry()) is not None):
-            svc.timing.late_samples += 1
+            svc.timing.sample_lost()
             return snap
 
 

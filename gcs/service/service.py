@@ -106,6 +106,11 @@ class FormationService:
                            sim_clock=lambda: self.sim_now(0.0), scenario_clock=self.scenario_time)
         # One process for the whole swarm writes run.csv; one agent of a spread swarm run-<sysid>.csv.
         self.spread = set(self.hosted) != set(c.formation.agents)
+        # Lockstep samples at t_k (D = 0) when one process steps every agent over links that are
+        # not impaired. The processes of a spread swarm meet on steps stamped ahead of their
+        # vehicles' clocks (gcs.service.spread); a simulated loss would hold a waiting vehicle
+        # for each lost sample, and a delay for every one.
+        self.timing.exact = c.lockstep and not self.spread and not c.faults.links.active
         suffix = "-" + "-".join(str(a) for a in self.hosted) if self.spread else ""
         self.record = RunRecorder(c.log_dir, suffix, self.leader_id, c.model, self._note_error)
         self.setpoints = SetpointStream(c.params, c.speedup_hint)

@@ -1,6 +1,7 @@
 """When the formation service samples its vehicles, and when its setpoints act: the lead D
-(a whole number of telemetry periods covering the recent transport time: 20 ms, or the lean
-period a big swarm is asked for, gcs.service.streams), the step grid
+(with lockstep 0: the sample at t_k itself, while the vehicles wait for u_k; else, or while
+samples get lost, a whole number of telemetry periods covering the recent transport time:
+20 ms, or the lean period a big swarm is asked for, gcs.service.streams), the step grid
 t_0 lies on, and what every setpoint measured (docs/architecture.md, "Threads and time").
 No sockets and no clocks here: the service passes simulated times in.
 """
@@ -36,13 +37,24 @@ class StepTiming:
     step_late_s: list[float] = field(default_factory=list)  # per step: its latest setpoint past t_k, >= 0
     _step: list[float] = field(default_factory=list)
     late_samples: int = 0  # samples not in by t_k + slack (lost, late): the vehicle's latest was used
+    exact: bool = False  # lockstep: sample at t_k (D = 0) while no sample was lost in the last WINDOW steps
+    _steps: int = 0
+    _lost_at: int = -WINDOW  # the step of the latest lost sample
 
     def lead_s(self, sim_rate: float, rtt_s: float | None, first: bool = False) -> float:
         """D: a whole number of telemetry periods covering the recent transport p95 + margin.
         ``first``: the first step after START/RESUME: its solves are cold (P1's first takes
         tens of ms, iterated to convergence from hover), so its lead covers twice the cold
         solve measured at warm-up, and at least T/2 (at rest on the ground nothing is
-        predicted; in the air the prediction is good over that long)."""
+        predicted; in the air the prediction is good over that long).
+
+        ``exact`` (lockstep), not the first step: 0, the sample at t_k. The vehicles wait at
+        t_k for u_k, so nothing is predicted and a live run flies what the offline runner
+        flies (the transport costs real time, not fidelity). While samples get lost (one in
+        the last WINDOW steps) the lead is as without: a vehicle that waits at t_k sends no
+        later sample, so each lost one would hold it for the lockstep sample wait."""
+        if self.exact and not first and self._steps - self._lost_at >= WINDOW:
+            return 0.0
         period = self.telemetry_period_s
         most = max(1, int(math.floor(0.5 * self.sample_s / period + 1e-9)))
         if first:
@@ -86,6 +98,12 @@ class StepTiming:
 
     def begin_step(self) -> None:
         self._step = []
+        self._steps += 1
+
+    def sample_lost(self) -> None:
+        """A vehicle's sample was not in (lost, late): its latest was used."""
+        self.late_samples += 1
+        self._lost_at = self._steps
 
     def note(self, t_k: float, t_sample_s: float, at_vehicle_s: float, timed: bool, first: bool = False) -> float:
         """One setpoint: sampled at ``t_sample_s``, due at ``t_k``, at the vehicle (TIMESYNC

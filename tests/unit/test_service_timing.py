@@ -1,6 +1,7 @@
 """The service's step timing (gcs.service.timing) and its state prediction (gcs.service.predict).
 
-The live service samples at t_k - D and predicts to t_k; for a PAPER-model leader the
+With lockstep the live service samples at t_k itself (D = 0) while the vehicles wait for
+u_k; without, or while samples get lost, it samples at t_k - D and predicts to t_k; for a PAPER-model leader the
 prediction must be the vehicle's own integration (same plant, same 4 ms steps), so that
 live steps see what the offline runner sees at t_k.
 """
@@ -33,6 +34,22 @@ def test_the_lead_is_whole_stream_periods_covering_the_recent_transport():
     assert tm.lead_s(4.0, None, first=True) == pytest.approx(0.4)  # never beyond what a vehicle holds
     tm.rate_changed(10.0)  # 10x faster: the same wall time is 10x more sim time, capped at T/2
     assert tm.lead_s(10.0, None) == pytest.approx(0.14)
+
+
+def test_lockstep_samples_at_t_k_until_a_sample_is_lost():
+    tm = StepTiming(0.3, exact=True)
+    for _ in range(10):
+        tm.note(1.0, 0.98, 1.005, timed=True)  # 25 ms transport: no matter, the vehicles wait at t_k
+    tm.begin_step()
+    assert tm.lead_s(1.0, None) == 0.0
+    assert tm.lead_s(1.0, None, first=True) == pytest.approx(0.14)  # (the first step is solved ahead)
+    tm.sample_lost()  # a vehicle waiting at t_k sends no later sample: predict again for a while
+    assert tm.late_samples == 1
+    for _ in range(40):
+        assert tm.lead_s(1.0, None) == pytest.approx(0.04)
+        tm.begin_step()
+    assert tm.lead_s(1.0, None) == 0.0
+    assert StepTiming(0.3).lead_s(1.0, None) == pytest.approx(TELEMETRY_PERIOD_S)  # without lockstep
 
 
 def test_a_first_step_transport_is_recorded_but_not_adapted_to():
