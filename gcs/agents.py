@@ -123,9 +123,9 @@ class FollowerAgent:
         """``cooperative``: the vehicles that avoid this one too (the other followers): each
         takes half of a separation; any other vehicle (the leader) is avoided in full."""
         self.sysid, self.params = sysid, params
-        self.mpc = FollowerMpc(params, offsets, config, sysid=sysid)
-        self.config = config
         self.cooperative = frozenset(int(j) for j in cooperative) - {sysid}
+        self.mpc = FollowerMpc(params, offsets, config, sysid=sysid, lagged=self.cooperative | {sysid})
+        self.config = config
         self._thrust_n = params.mass_kg * params.g_m_s2  # the last commanded thrust and u_tr (the lag state's)
         self._u_tr = np.zeros(3)
 

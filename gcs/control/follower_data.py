@@ -11,15 +11,17 @@ what changes every step is computed here in one call of a casadi function compil
   a vehicle that is only avoided), ``last`` (the last solved plan, zeros before the first),
   ``par`` = [mean offset d (3), n, z_min, slots in use]; with separation rows also
   ``share`` (per slot, its part of the separation), ``sep`` = [d_safe, cos, sin of
-  keep-right, (d_safe + range)^2] and ``su_t`` (Su, C-ordered: set once);
+  keep-right, (d_safe + range)^2, the first slot the choice looks at (0, or past the cost
+  neighbours' slots when their paths to keep from are given again, after them)] and
+  ``su_t`` (Su, C-ordered: set once);
 - outputs: ``q`` (the linear term, with the slack's price), ``lower``/``upper`` (the rows:
   z(h) | v(h) | separation), ``p_lin`` (the follower's positions under its previous plan
   shifted, h = 0..N, from the measured state), ``p_free`` (its positions with U = 0,
   h = 1..N), ``d2`` (per slot, the smallest squared distance between p_lin and that path
   over h = 1..N), ``finite`` (a sum of x0, q and the bounds: finite iff they all are); with
   separation rows also ``block`` (A's separation rows with the slack's column, C-ordered),
-  ``pick`` (the slots of the K nearest slots in use within reach, nearest first, ties to
-  the lower slot) and ``used`` (how many: the rows of the others are empty).
+  ``pick`` (the slots of the K nearest slots in use within reach from ``sep[4]`` on,
+  nearest first, ties to the lower slot) and ``used`` (how many: the rows of the others are empty).
 
 The formulas are those of ``docs/follower-control.md`` (the relaxed z and X_tr bounds) and
 :mod:`gcs.control.separation` (the linearisation path, the rows), written once in casadi.
@@ -38,7 +40,7 @@ from vehicles.compiled import BufferCall, compiled_cached
 __all__ = ["StepMatrices", "StepData", "PAR_SIZE", "SEP_SIZE"]
 
 PAR_SIZE = 6  # [d_x, d_y, d_z, n_neighbours, z_min, slots in use]
-SEP_SIZE = 4  # [d_safe, cos, sin of keep-right, (d_safe + range)^2]
+SEP_SIZE = 5  # [d_safe, cos, sin of keep-right, (d_safe + range)^2, the first slot chosen from]
 
 
 @dataclass(frozen=True)
@@ -112,11 +114,12 @@ def _function(m: StepMatrices, slots: int, name: str) -> cs.Function:
     outs = [q, lower, upper, p_lin, p_free, cs.vertcat(*d2), cs.sum1(x0) + cs.sum1(q) + cs.sum1(lower) + cs.sum1(upper)]
     out_names = ["q", "lower", "upper", "p_lin", "p_free", "d2", "finite"]
     if m.n_sep:
-        # The separation's choice: the K nearest slots in use within reach (ties: the lower
-        # slot), as a 0/1 selection of the slots per rank (nearest first) and their indices.
+        # The separation's choice: the K nearest slots in use within reach from slot sep[4] on
+        # (ties: the lower slot), as a 0/1 selection of the slots per rank (nearest first) and
+        # their indices.
         sep = cs.SX.sym("sep", SEP_SIZE)
         k = m.n_sep // (2 * n)
-        inr = [cs.logic_and(par[5] > j, d2[j] < sep[3]) for j in range(slots)]
+        inr = [cs.logic_and(cs.logic_and(par[5] > j, sep[4] <= j), d2[j] < sep[3]) for j in range(slots)]
         rank = [sum((inr[i] * (d2[i] <= d2[j] if i < j else d2[i] < d2[j]) for i in range(slots) if i != j),
                     cs.SX(0.0)) for j in range(slots)]
         sel = [[cs.logic_and(inr[j], rank[j] == r) for j in range(slots)] for r in range(k)]

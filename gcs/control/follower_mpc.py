@@ -13,7 +13,8 @@ trajectory from what j published one sample ago (eq. (16)-(17), docs/paper.md, i
 (P2) its whole plan, shifted, the last stage repeated; under LIMITED (P3) its first input,
 then zero (the paper's equation, default) or held (:class:`NeighbourPrediction`). Its own
 prediction is the paper's double integrator or, by default, one with the onboard attitude
-loop's lag (:mod:`gcs.control.follower_model`); neighbours are predicted as double integrators.
+loop's lag (:mod:`gcs.control.follower_model`); neighbours are predicted as double integrators
+in the cost, and the other followers through the lag where d_safe is kept from them.
 
 The QP is condensed (U = [u_0..u_{N-1}] plus one separation slack), built once and updated
 every step, on a selectable back-end (:class:`~vehicles.qp_backends.QpBackend`, default
@@ -297,7 +298,8 @@ class FollowerMpc:
 
     def __init__(self, params: QuadParams, offsets: Mapping[int, Sequence[float] | np.ndarray],
                  config: FollowerMpcConfig = FollowerMpcConfig(), accel_box: AccelBox | None = None, *,
-                 slots: int = DEFAULT_SLOTS, cache_dir: str | None = None, sysid: int | None = None) -> None:
+                 slots: int = DEFAULT_SLOTS, cache_dir: str | None = None, sysid: int | None = None,
+                 lagged: Collection[int] = ()) -> None:
         """``slots``: how many vehicles (neighbours, then others within reach) the compiled
         step data takes per solve (it is rebuilt when the neighbours and ``max_vehicles``
         need more; more others are pre-filtered to the nearest). ``cache_dir``: where its
@@ -318,6 +320,10 @@ class FollowerMpc:
         self._sx = phi[1:, 0:3, :].reshape(3 * n, self._nx)  # own positions h = 1..N
         self._su = gamma[1:, 0:3, :].reshape(3 * n, 3 * n)
         self._a, self._b = transition_matrices(t, config.discretisation)  # neighbours: the double integrator
+        self._lagged = frozenset(int(j) for j in lagged) if config.formulation is FollowerFormulation.LAG_AWARE \
+            else frozenset()
+        self._a_lag, self._b_lag = prediction_model(config.formulation, config.lag, t) if self._lagged \
+            else (self._a, self._b)
         self._w = np.repeat(np.r_[np.full(n - 1, config.q), config.p], 3)
         sz, az = phi[1:, 2, :], gamma[1:, 2, :]
         sv, av = phi[1:, 3:6, :].reshape(3 * n, self._nx), gamma[1:, 3:6, :].reshape(3 * n, 3 * n)
@@ -380,7 +386,7 @@ class FollowerMpc:
             config.backend, self._hessian(), q0, self._amat[:4 * n], self._lb, self._ub, lower[:4 * n],
             upper[:4 * n], settings)
         self._bind_data()
-        self._maps: dict[tuple[int, int], np.ndarray] = {}  # (age, plan rows) -> path map, live config's
+        self._maps: dict[tuple, np.ndarray] = {}  # (age, plan rows[, True: through the lag]) -> path map
         self._last_plan: np.ndarray | None = None
         self._last_x0: np.ndarray | None = None
         self._last_applied = np.zeros((n, 3))
@@ -470,15 +476,16 @@ class FollowerMpc:
         x1 = self._mfull[self._nx:2 * self._nx] @ np.concatenate((self._last_x0, self._last_applied.ravel()))
         return x1[6:]
 
-    def _path_map(self, age: int, plan_len: int) -> np.ndarray:
+    def _path_map(self, age: int, plan_len: int, lagged: bool = False) -> np.ndarray:
         """The linear map [x_j, plan_j] -> x_j^'s positions at h = 0..N (eq. (16)-(17)) (3N + 3)
-        under the live info pattern and prediction, cached (``self._maps``, by (age, plan rows))."""
+        under the live info pattern and prediction, through the lag or not, cached."""
         cfg = self.config
-        m = neighbour_path_map(self._a, self._b, self._built.horizon, age, plan_len, cfg.info is InfoPattern.FULL,
+        a, b = (self._a_lag, self._b_lag) if lagged else (self._a, self._b)
+        m = neighbour_path_map(a, b, self._built.horizon, age, plan_len, cfg.info is InfoPattern.FULL,
                                cfg.prediction is NeighbourPrediction.CONSTANT_INPUT)
         if len(self._maps) > 256:  # ages of stale data: never unbounded
             self._maps.clear()
-        self._maps[(age, plan_len)] = m
+        self._maps[(age, plan_len) if not lagged else (age, plan_len, True)] = m
         return m
 
     @property
@@ -506,9 +513,10 @@ class FollowerMpc:
                 continue
             else:
                 age = max(0, int(round((now_s - data.t_s) / t_s)))
-            m = maps.get((age, data.u_plan.shape[0]))
+            lag = j in self._lagged
+            m = maps.get((age, data.u_plan.shape[0], True) if lag else (age, data.u_plan.shape[0]))
             if m is None:
-                m = self._path_map(age, data.u_plan.shape[0])
+                m = self._path_map(age, data.u_plan.shape[0], lag)
             m.dot(data.flat, out=paths[len(ids)])
             ids.append(j)
         return OtherPaths(np.array(ids, dtype=int), paths[:len(ids)].reshape(len(ids), n + 1, 3), self._paths_spec)
@@ -561,8 +569,13 @@ class FollowerMpc:
         if self._n_sep:
             if cooperative is not self._coop:
                 self._share_neighbours(cooperative)
+            first = 0
             if others:
                 slot_ids, k = self._place_others(others, now_s, cooperative)
+                if self._lagged:  # the neighbours' paths through the lag came again with the others:
+                    first = len(self._neighbour_ids)  # kept from on those, not on their cost paths
+            if d.sep[4] != first:
+                d.sep[4] = first
         d.par[5] = k
         d.trigger()  # q, the row bounds and the separation rows, straight into the back-end's arrays
         if not math.isfinite(d.finite[0]):  # the sum of x0, q and the bounds (nothing has been sent)
@@ -612,7 +625,7 @@ class FollowerMpc:
         """Where the vehicles ``ids`` (an OtherPaths') go in the slots: (their key, the rows
         of those kept from, the slots' sysids, whether they fit, the runs (slots, rows) to copy)."""
         d, nb = self._data, len(self._neighbour_ids)
-        out = {*self._neighbour_ids, *self._own}
+        out = {*self._own} if self._lagged else {*self._neighbour_ids, *self._own}  # (see solve)
         rows = np.array([r for r, j in enumerate(ids.tolist()) if j not in out], dtype=np.intp)
         fits = rows.size <= d.slots - nb
         slot_ids, runs = [], []
@@ -676,7 +689,7 @@ class FollowerMpc:
         if self._data.has_rows:
             self._data.sep[3] = self._reach2
         self._paths_spec = (self._built.horizon, self._built.sample_s, self._built.discretisation, cfg.info,
-                            cfg.prediction, cfg.separation.max_age_s)
+                            cfg.prediction, cfg.separation.max_age_s, self._lagged)
         self._live = cfg
 
     def _result(self, sol: QpSolution, x0: np.ndarray, used: tuple[int, ...]) -> FollowerMpcResult:

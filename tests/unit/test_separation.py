@@ -183,3 +183,62 @@ def test_the_step_data_chooses_and_fills_the_rows_as_separation_rows_does(slots)
         np.testing.assert_array_equal(mpc._solver.row_lower[4 * N:4 * N + m], lower)
         assert np.all(mpc._amat[4 * N + m:, :-1] == 0.0)
         x0 = res.x_pred[1].copy()
+
+
+def _moving(sysid, p, u, t_s=0.0) -> NeighbourData:
+    """A vehicle at p, at rest, whose plan asks for the acceleration u from its second stage on."""
+    plan = np.zeros((N, 3))
+    plan[1:] = u
+    return NeighbourData(sysid, np.r_[p, 0.0, 0.0, 0.0], plan, t_s)
+
+
+def test_a_followers_plan_is_predicted_through_the_lag_as_it_predicts_itself():
+    """With the lag-aware formulation the other followers (``lagged``) are predicted as each
+    follower predicts itself: their plan asks for u_tr, which the attitude loop realises
+    late; the leader's plan is its acceleration (the double integrator). Held at the first
+    input the two agree; after a step the lagged path trails."""
+    from gcs.control.follower_model import DEFAULT_ATTITUDE_LAG, neighbour_path_map, prediction_model
+    from gcs.control.follower_mpc import Discretisation, transition_matrices
+
+    a2, b2 = transition_matrices(0.3, Discretisation.ZERO_ORDER_HOLD)
+    a10, b10 = prediction_model(FollowerFormulation.LAG_AWARE, DEFAULT_ATTITUDE_LAG, 0.3)
+    x = np.r_[1.0, 2.0, 2.0, 0.5, 0.0, 0.0]
+    held = np.tile([1.0, -0.5, 0.2], N).reshape(N, 3)
+    for age in (0, 1, 2):
+        m2, m10 = (neighbour_path_map(a, b, N, age, N, True, False) for a, b in ((a2, b2), (a10, b10)))
+        np.testing.assert_allclose(m10 @ np.r_[x, held.ravel()], m2 @ np.r_[x, held.ravel()], atol=1e-12)
+    step = _moving(5, [0.0, 0.0, 2.0], [1.0, 0.0, 0.0])
+    m2, m10 = (neighbour_path_map(a, b, N, 1, N, True, False) for a, b in ((a2, b2), (a10, b10)))
+    p2, p10 = (m @ step.flat for m in (m2, m10))
+    assert np.all(p10[6::3] < p2[6::3] - 1e-3)  # x from h = 2 on: behind
+    np.testing.assert_allclose(p10[2::3], p2[2::3], atol=1e-12)  # vertical: no lag
+
+    heard = {1: _moving(1, [0.0, 3.0, 2.0], [1.0, 0.0, 0.0]), 5: step}
+    lag = FollowerMpcConfig(separation=SeparationConfig())
+    ours = FollowerMpc(PAPER_QUAD, {1: [4.0, 20.0, 0.0]}, lag, sysid=3, lagged={3, 5}).predict_others(heard)
+    plain = FollowerMpc(PAPER_QUAD, {1: [4.0, 20.0, 0.0]}, lag, sysid=3).predict_others(heard)
+    rows = {int(j): r for r, j in enumerate(ours.ids)}
+    np.testing.assert_array_equal(ours.paths[rows[1]], plain.paths[rows[1]])  # the leader: as it was
+    np.testing.assert_allclose(ours.paths[rows[5]].ravel(), p10, atol=1e-12)
+    assert ours.spec != plain.spec  # (a follower predicting otherwise cannot reuse them)
+    paper = (FollowerMpc(PAPER_QUAD, {1: [4.0, 20.0, 0.0]}, _cfg(), sysid=3, lagged=g).predict_others(heard)
+             for g in ({3, 5}, ()))
+    np.testing.assert_array_equal(*(p.paths for p in paper))  # the paper's scheme: as the paper predicts
+
+
+def test_a_follower_neighbour_is_kept_from_once_on_its_lagged_path():
+    """A neighbour that is a follower, within reach: kept from on the path through the lag
+    (given again with the others), not on its cost path as well."""
+    nb = _moving(5, [0.0, 1.3, 2.0], [0.0, -1.0, 0.0])
+    lag = FollowerMpcConfig(separation=SeparationConfig())
+    mpc = FollowerMpc(PAPER_QUAD, {5: [0.0, -2.0, 0.0]}, lag, sysid=3, lagged={3, 5})
+    x0 = np.array([0.0, 0.0, 2.0, 0.0, 0.0, 0.0])
+    heard = {5: nb, 3: _still(3, x0[:3])}
+    res = mpc.solve(x0, {5: nb}, others=mpc.predict_others(heard), cooperative=frozenset({5}))
+    assert res.separation_vehicles == (5,)
+    d = mpc._data
+    np.testing.assert_array_equal(d.paths[1], mpc.predict_others(heard).paths[0].ravel())  # slot 1: lagged
+    assert not np.array_equal(d.paths[0], d.paths[1])  # slot 0: its cost path (the double integrator)
+    assert int(d.pick[0]) == 1
+    alone = mpc.solve(x0, {5: nb}, cooperative=frozenset({5}))  # no others: its cost path, as before
+    assert alone.separation_vehicles == (5,) and int(d.pick[0]) == 0
