@@ -154,6 +154,26 @@ def test_demo_headless_reaches_formation_and_writes_logs(tmp_path, streams):
             np.testing.assert_allclose(live[c][:n], ref[c][:n], atol=0.05, err_msg=f"vehicle {s} {c}")
 
 
+@pytest.mark.parametrize("avoid", [True, False])
+def test_live_swap_keeps_d_safe_with_avoidance_and_not_without(tmp_path, avoid):
+    """Two followers start in each other's slots (their straight paths cross): live, as
+    offline, every pair stays at or above d_safe with the separation constraints, and the two
+    pass closer without them."""
+    out = tmp_path / "run"
+    demo = Proc(["demo", "--headless", "--scenario", "swap", "--duration", "8", "--speedup", "2",
+                 f"--base-port={free_base_port(3)}", f"--log-dir={out}", "--log-level=WARNING", "--no-figures",
+                 *([] if avoid else ["--no-avoidance"])], tmp_path / "demo.log")
+    try:
+        demo.p.wait(200)
+    finally:
+        rc = demo.stop()
+    assert rc == 0, demo.text()
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["min_separation_pair"] == [2, 3], m["min_separation_pair"]
+    d_safe = builtin_scenario("swap").d_safe_m
+    assert (m["min_separation_m"] >= d_safe) is avoid, (m["min_separation_m"], d_safe)
+
+
 def test_sigint_of_demo_leaves_no_process_and_readable_logs(tmp_path):
     out = tmp_path / "run"
     demo = Proc(["demo", "--headless", "--scenario", "line", "--duration", "120", "--speedup", "2",
