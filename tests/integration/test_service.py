@@ -2,7 +2,8 @@
 loopback TCP, free ports, every process stopped by PID (also on failure).
 
 - a short Example One run (``mavswarm demo --headless``) reaches formation and leaves
-  metrics.json, run.csv and readable .tlog files;
+  metrics.json, run.csv and readable .tlog files, and flies what ``mavswarm simulate`` flies;
+- the swap scenario keeps d_safe live with the separation constraints, and not without;
 - SIGINT of ``mavswarm demo --headless`` leaves no process behind and readable logs;
 - a spread swarm (``mavswarm formation --agent 1`` and ``--agent 2`` in two processes):
   killing the leader's process makes the follower hold and exit; pausing it (SIGSTOP) past
@@ -109,21 +110,26 @@ def tlog_types(path: Path) -> dict[str, int]:
     return seen
 
 
-@pytest.mark.parametrize("streams", ["auto", "lean"])  # lean: sampled on the 60 ms grid, the same flight
-def test_demo_headless_reaches_formation_and_writes_logs(tmp_path, streams):
+def _headless_demo(tmp_path: Path, scenario: str, duration_s: float, *flags: str) -> tuple[Path, dict, str]:
+    """``mavswarm demo --headless`` at speed-up 2 to its end (exit 0): its log dir, metrics and output."""
     out = tmp_path / "run"
-    demo = Proc(["demo", "--headless", "--scenario", "line", "--duration", "10", "--speedup", "2",
-                 f"--base-port={free_base_port(3)}", f"--log-dir={out}", "--log-level=WARNING", f"--streams={streams}"],
+    demo = Proc(["demo", "--headless", "--scenario", scenario, "--duration", str(duration_s), "--speedup", "2",
+                 f"--base-port={free_base_port(3)}", f"--log-dir={out}", "--log-level=WARNING", *flags],
                 tmp_path / "demo.log")
     try:
         demo.p.wait(200)
     finally:
         rc = demo.stop()
     assert rc == 0, demo.text()
-    m = json.loads((out / "metrics.json").read_text())
+    return out, json.loads((out / "metrics.json").read_text()), demo.text()
+
+
+@pytest.mark.parametrize("streams", ["auto", "lean"])  # lean: sampled on the 60 ms grid, the same flight
+def test_demo_headless_reaches_formation_and_writes_logs(tmp_path, streams):
+    out, m, text = _headless_demo(tmp_path, "line", 10, f"--streams={streams}")
     assert m["scenario"] == "line" and m["info"] == "full" and m["live"] is True
     # the story at the end, as `mavswarm simulate` tells it, and its figures
-    assert "line / full: leader error" in demo.text() and "follower 3: formation error" in demo.text()
+    assert "line / full: leader error" in text and "follower 3: formation error" in text
     assert (out / "figures" / "trajectories_3d.png").is_file() and (out / "figures" / "rotors_2.png").is_file()
     assert m["leader"]["tracking_error_final_m"] < 0.3, m["leader"]
     for f in m["followers"]:  # offline after 10 s: 0.014 and 0.047 m
@@ -159,16 +165,7 @@ def test_live_swap_keeps_d_safe_with_avoidance_and_not_without(tmp_path, avoid):
     """Two followers start in each other's slots (their straight paths cross): live, as
     offline, every pair stays at or above d_safe with the separation constraints, and the two
     pass closer without them."""
-    out = tmp_path / "run"
-    demo = Proc(["demo", "--headless", "--scenario", "swap", "--duration", "8", "--speedup", "2",
-                 f"--base-port={free_base_port(3)}", f"--log-dir={out}", "--log-level=WARNING", "--no-figures",
-                 *([] if avoid else ["--no-avoidance"])], tmp_path / "demo.log")
-    try:
-        demo.p.wait(200)
-    finally:
-        rc = demo.stop()
-    assert rc == 0, demo.text()
-    m = json.loads((out / "metrics.json").read_text())
+    _, m, _ = _headless_demo(tmp_path, "swap", 8, "--no-figures", *([] if avoid else ["--no-avoidance"]))
     assert m["min_separation_pair"] == [2, 3], m["min_separation_pair"]
     d_safe = builtin_scenario("swap").d_safe_m
     assert (m["min_separation_m"] >= d_safe) is avoid, (m["min_separation_m"], d_safe)
