@@ -223,8 +223,9 @@ def separation_rows(p_lin: np.ndarray, others: np.ndarray | list[np.ndarray], sh
     positions with U = 0. Every stage h = 1..N gets two rows, with the normal of h and of
     h - 1, so both ends of each interval lie in one half-space (and so does the straight
     segment between them). Returns (rows (2 K N, 3N), lower bounds, which of ``others``
-    were used), K <= ``config.max_vehicles``. (A follower's QP uses :class:`SeparationRows`,
-    which this wraps, on its own arrays.)
+    were used), K <= ``config.max_vehicles``. (A follower's QP makes the same choice and
+    rows inside its compiled step data, :mod:`gcs.control.follower_data`, from the same
+    expressions; this, through :class:`SeparationRows`, is what tests compare it with.)
     """
     n = su3.shape[0]
     paths = np.asarray(others, dtype=float).reshape(-1, n + 1, 3)
