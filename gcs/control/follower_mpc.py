@@ -304,7 +304,12 @@ class FollowerMpc:
         step data takes per solve (it is rebuilt when the neighbours and ``max_vehicles``
         need more; more others are pre-filtered to the nearest). ``cache_dir``: where its
         compiled function is kept (default: vehicles.compiled's). ``sysid``: the follower's
-        own, left out of ``solve``'s ``others``."""
+        own, left out of ``solve``'s ``others``. ``lagged``: the vehicles whose published plans
+        are what they ask of their attitude loop (the formation's followers): with the
+        lag-aware formulation d_safe is kept from them on their plans through the lag, as
+        this follower predicts itself (the neighbours among them too, when ``others`` come:
+        their cost paths stay the double integrator's); any other vehicle (the leader, whose
+        plan is its predicted acceleration) is predicted as a double integrator."""
         if not isinstance(config, FollowerMpcConfig):
             raise ValueError(f"config must be a FollowerMpcConfig, got {type(config).__name__}")
         if isinstance(slots, bool) or not isinstance(slots, int) or slots < 1:
