@@ -11,8 +11,9 @@ ratios rather than absolute numbers):
 - P2 and P3, per QP back-end (daqp, osqp): per-solve wall time of the whole step (building
   the QP, solving, the result) over Example One flown by the offline runner with the default
   follower settings (lag-aware, separation on), and the back-end's own solve time alone
-  (``qp_only_ms``), and the call's thread CPU time (``cpu_ms``); the rows ``P2`` / ``P3``
-  are the default back-end's;
+  (``qp_only_ms``), and the call's thread CPU time (``cpu_ms``), those two recorded in a
+  second run (their recording would add ~10 us to every wall time); the rows ``P2`` /
+  ``P3`` are the default back-end's;
 - P4, per preset (default, paper) and back-end: per-solve wall time of the onboard attitude
   MPC over a closed loop of steps, and its thread CPU time;
 - followers per core: 1 / (rate x median upper-layer solve) at the paper's rate (1/T) and at
@@ -69,8 +70,8 @@ def _bench_p1(quick: bool) -> dict:
 @contextlib.contextmanager
 def _qp_times(into: list[float], cpu: list[float]):
     """Record each P2/P3 solve's own back-end time (``FollowerMpcResult.solver_time_s``) and
-    the call's thread CPU time while the offline runner measures the whole step's wall time
-    (the ``solve_ms`` of its log)."""
+    the call's thread CPU time (in a run of its own: the wrapper would add to the whole
+    step's wall time, the ``solve_ms`` of the offline runner's log)."""
     from gcs.control.follower_mpc import FollowerMpc
 
     solve = FollowerMpc.solve
@@ -104,10 +105,13 @@ def _bench_offline(quick: bool) -> dict:
             for backend in QpBackend:  # side by side, in one run
                 cfg = OfflineConfig(builtin_scenario("line"), info, duration_s=duration,
                                     follower=FollowerMpcConfig(backend=backend))
+                # The wall times from a run as flown; the back-end's and the CPU times from a
+                # second, recorded one (the recording wrapper itself costs ~10 us a call).
+                run = run_offline(cfg, Path(tmp) / f"{name}-{backend.value}.csv")
                 qp: list[float] = []
                 cpu: list[float] = []
                 with _qp_times(qp, cpu):
-                    run = run_offline(cfg, Path(tmp) / f"{name}-{backend.value}.csv")
+                    run_offline(cfg, Path(tmp) / f"{name}-{backend.value}-recorded.csv")
                 log = read_run_log(run.log_path)
                 solves = np.concatenate([log.vehicles[i]["solve_ms"] for i in log.follower_sysids]) / 1e3
                 fallbacks = int(sum(np.count_nonzero(log.vehicles[i]["fallback"] != "") for i in log.follower_sysids))
