@@ -169,8 +169,8 @@ def neighbour_path_map(a: np.ndarray, b: np.ndarray, n: int, age: int, plan_len:
     """(3N + 3, 6 + 3 plan_len): [x_j, plan_j] -> neighbour j's assumed positions at h = 0..N,
     published ``age`` samples ago, under the model (a, b) (eq. (16)-(17) with the double
     integrator, 6 states; with the lag-aware model, 10 states, a follower's plan is realised
-    through its attitude loop's lag, taken at rest on the plan's first input when published:
-    its horizontal acceleration that input, its rate 0).
+    through its attitude loop's lag, taken at rest when published: its horizontal
+    acceleration and its rate 0, as the state [p, v] it publishes does not say).
 
     ``full_plan`` (P2): the plan, the last stage repeated; else (P3) its first input, then
     that input held (``hold_first``) or zero.
@@ -182,10 +182,8 @@ def neighbour_path_map(a: np.ndarray, b: np.ndarray, n: int, age: int, plan_len:
         row = min(k, plan_len - 1) if full_plan else (0 if k == 0 or hold_first else -1)
         if row >= 0:
             sel[3 * k:3 * k + 3, 3 * row:3 * row + 3] = np.eye(3)
-    x_age, u_age = np.eye(nx, 6), np.zeros((nx, 3 * count))  # the state when published, then ``age`` steps on
-    if nx > 6:
-        u_age[6, 0] = u_age[8, 1] = 1.0  # [a_x, a_x', a_y, a_y'] = [u_x, 0, u_y, 0] of the first input
-    for k in range(age):
+    x_age, u_age = np.eye(nx, 6), np.zeros((nx, 3 * count))  # the state when published (lag at rest), then
+    for k in range(age):  # ``age`` steps on
         x_age, u_age = a @ x_age, a @ u_age
         u_age[:, 3 * k:3 * k + 3] += b
     phi, gamma = stacked_prediction(a, b, n)

@@ -195,19 +195,21 @@ def _moving(sysid, p, u, t_s=0.0) -> NeighbourData:
 def test_a_followers_plan_is_predicted_through_the_lag_as_it_predicts_itself():
     """With the lag-aware formulation the other followers (``lagged``) are predicted as each
     follower predicts itself: their plan asks for u_tr, which the attitude loop realises
-    late; the leader's plan is its acceleration (the double integrator). Held at the first
-    input the two agree; after a step the lagged path trails."""
-    from gcs.control.follower_model import DEFAULT_ATTITUDE_LAG, neighbour_path_map, prediction_model
+    late (its state when published taken at rest: [p, v] do not say); the leader's plan is
+    its acceleration (the double integrator)."""
+    from gcs.control.follower_model import (DEFAULT_ATTITUDE_LAG, neighbour_path_map, prediction_model,
+                                            stacked_prediction)
     from gcs.control.follower_mpc import Discretisation, transition_matrices
 
     a2, b2 = transition_matrices(0.3, Discretisation.ZERO_ORDER_HOLD)
     a10, b10 = prediction_model(FollowerFormulation.LAG_AWARE, DEFAULT_ATTITUDE_LAG, 0.3)
-    x = np.r_[1.0, 2.0, 2.0, 0.5, 0.0, 0.0]
-    held = np.tile([1.0, -0.5, 0.2], N).reshape(N, 3)
-    for age in (0, 1, 2):
-        m2, m10 = (neighbour_path_map(a, b, N, age, N, True, False) for a, b in ((a2, b2), (a10, b10)))
-        np.testing.assert_allclose(m10 @ np.r_[x, held.ravel()], m2 @ np.r_[x, held.ravel()], atol=1e-12)
     step = _moving(5, [0.0, 0.0, 2.0], [1.0, 0.0, 0.0])
+    m2, m10 = (neighbour_path_map(a, b, N, 0, N, True, False) for a, b in ((a2, b2), (a10, b10)))
+    phi, gamma = stacked_prediction(a10, b10, N)  # the lag model's own prediction, the lag at rest
+    own = (phi @ np.r_[step.x_tr, np.zeros(4)] + gamma @ step.u_plan.ravel())[:, 0:3].ravel()
+    np.testing.assert_allclose(m10 @ step.flat, own, atol=1e-12)
+    coast = NeighbourData(5, np.r_[1.0, 2.0, 2.0, 0.5, -0.2, 0.1], np.zeros((N, 3)), 0.0)
+    np.testing.assert_allclose(m10 @ coast.flat, m2 @ coast.flat, atol=1e-12)  # no input: no lag to show
     m2, m10 = (neighbour_path_map(a, b, N, 1, N, True, False) for a, b in ((a2, b2), (a10, b10)))
     p2, p10 = (m @ step.flat for m in (m2, m10))
     assert np.all(p10[6::3] < p2[6::3] - 1e-3)  # x from h = 2 on: behind
