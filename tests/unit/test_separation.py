@@ -197,8 +197,12 @@ def test_a_followers_plan_is_predicted_through_the_lag_as_it_predicts_itself():
     follower predicts itself: their plan asks for u_tr, which the attitude loop realises
     late (its state when published taken at rest: [p, v] do not say); the leader's plan is
     its acceleration (the double integrator)."""
-    from gcs.control.follower_model import (DEFAULT_ATTITUDE_LAG, neighbour_path_map, prediction_model,
-                                            stacked_prediction)
+    from gcs.control.follower_model import (
+        DEFAULT_ATTITUDE_LAG,
+        neighbour_path_map,
+        prediction_model,
+        stacked_prediction,
+    )
     from gcs.control.follower_mpc import Discretisation, transition_matrices
 
     a2, b2 = transition_matrices(0.3, Discretisation.ZERO_ORDER_HOLD)
