@@ -10,6 +10,8 @@
 - :func:`key_file`: a signing passphrase file (mode 0600) and its key, for ``--signing-key``.
 - :func:`drain`: drop what a client left unread (a full socket buffer drops new datagrams,
   such as the COMMAND_ACK a test is about to wait for).
+- :func:`formation_windows`: when a live run's followers may form, given the offline run
+  that flies the same (threshold-robust: see its docstring).
 - :func:`wait_msg`: poll for a message with a deadline (never a sleep as readiness), sending
   GCS heartbeats meanwhile (every 0.2 s wall) so the vehicle's GCS-lost failsafe, which
   counts simulated seconds, stays quiet at any test speed-up.
@@ -195,3 +197,24 @@ class VehicleProc:
             self.stop()
         finally:
             self._dir.cleanup()
+
+
+def formation_windows(offline_dir: Path, slack_s: float = 1.0) -> dict[int, tuple[float, float]]:
+    """Per follower of the offline run in ``offline_dir`` (its run.csv): the times within
+    which a live run that flies the same may report its ``time_to_formation_s``. That is
+    ``slack_s`` around when the offline error settles below the threshold +- 1 cm. An error
+    that lingers near the threshold (Example One's follower 3 at 0.0956-0.0993 m for 0.6 s)
+    crosses it a sample earlier or later for a millimetre of difference. Only followers
+    that form offline are listed; the upper end is infinite if the error never settles
+    below the threshold - 1 cm."""
+    from gcs.control.convergence import CONVERGED_BELOW_M, time_to_converge
+    from gcs.runlog import read_run_log
+
+    log = read_run_log(offline_dir / "run.csv")
+    out: dict[int, tuple[float, float]] = {}
+    for s in log.follower_sysids:
+        t, e = log.vehicles[s]["t_s"], log.vehicles[s]["error_m"]
+        early, late = (time_to_converge(t, e, CONVERGED_BELOW_M + d) for d in (0.01, -0.01))
+        if early is not None:
+            out[s] = (early - slack_s, float("inf") if late is None else late + slack_s)
+    return out

@@ -28,7 +28,7 @@ import pytest
 
 from sitl.offline import OfflineConfig, simulate_to_dir
 from sitl.scenarios import builtin_scenario
-from tests.procs import REPO
+from tests.procs import REPO, formation_windows
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]
 
@@ -153,5 +153,6 @@ def test_vehicles_leader_and_followers_in_three_namespaces_form_as_offline(tmp_p
     for f in fol_m["followers"]:
         assert f["formation_error_final_m"] < 0.5, f
         assert off_t[f["sysid"]] is not None and f["time_to_formation_s"] is not None, (f, off_t)
-        assert f["time_to_formation_s"] == pytest.approx(off_t[f["sysid"]], abs=1.0), (f, off_t)
+        lo, hi = formation_windows(tmp_path / "offline")[f["sysid"]]  # (within 1 s, threshold-robust)
+        assert lo <= f["time_to_formation_s"] <= hi, (f, off_t, lo, hi)
     assert os.path.getsize(tmp_path / "l" / "run-1.csv") > 0

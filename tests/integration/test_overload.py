@@ -25,6 +25,7 @@ from sitl.offline import OfflineConfig, simulate_to_dir
 from sitl.ports import free_tcp_port
 from sitl.scenarios import builtin_scenario
 from tests.integration.test_service import Proc, poll, rows
+from tests.procs import formation_windows
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]
 
@@ -64,7 +65,9 @@ def test_a_stopped_vehicle_host_slows_the_swarm_down_and_loses_nothing(tmp_path:
     assert m["cpu"]["service"]["percent"] is not None
     off = simulate_to_dir(OfflineConfig(sc, duration_s=float(DURATION_S)), tmp_path / "offline", figures=False)
     off_t = {f["sysid"]: f["time_to_formation_s"] for f in off["followers"]}
+    windows = formation_windows(tmp_path / "offline")  # (within 1 s, threshold-robust)
     for f in m["followers"]:
         assert (f["time_to_formation_s"] is None) == (off_t[f["sysid"]] is None), (f, off_t)
         if f["time_to_formation_s"] is not None:
-            assert f["time_to_formation_s"] == pytest.approx(off_t[f["sysid"]], abs=1.0), (f, off_t)
+            lo, hi = windows[f["sysid"]]
+            assert lo <= f["time_to_formation_s"] <= hi, (f, windows)

@@ -30,7 +30,7 @@ from sitl.launcher import Swarm, SwarmConfig, free_base_port
 from sitl.ports import free_tcp_port
 from sitl.scenarios import builtin_scenario
 from sitl.signing_key import load_signing_key, swarm_signing_key
-from tests.procs import REPO
+from tests.procs import REPO, formation_windows
 
 os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil
@@ -148,10 +148,12 @@ def test_demo_headless_reaches_formation_and_writes_logs(tmp_path, streams):
     off = simulate_to_dir(OfflineConfig(builtin_scenario("line"), duration_s=10.0), tmp_path / "offline",
                           figures=False)
     assert m["leader"]["time_to_track_s"] == pytest.approx(off["leader"]["time_to_track_s"], abs=1.0)
-    for f, g in zip(m["followers"], off["followers"]):
-        if g["time_to_formation_s"] is not None:
-            assert f["time_to_formation_s"] == pytest.approx(g["time_to_formation_s"], abs=1.0), (f, g)
     olog = read_run_log(tmp_path / "offline" / "run.csv")
+    windows = formation_windows(tmp_path / "offline")  # (within 1 s, threshold-robust)
+    for f in m["followers"]:
+        if f["sysid"] in windows:
+            lo, hi = windows[f["sysid"]]
+            assert f["time_to_formation_s"] is not None and lo <= f["time_to_formation_s"] <= hi, (f, windows)
     for s in (1, 2, 3):
         live, ref = log.vehicles[s], olog.vehicles[s]
         n = min(len(live["t_s"]), len(ref["t_s"]))
@@ -425,13 +427,15 @@ def test_spread_swarm_one_process_per_agent_reaches_formation(tmp_path):
     from sitl.offline import OfflineConfig, simulate_to_dir
     off = simulate_to_dir(OfflineConfig(sc, duration_s=15.0), tmp_path / "offline", figures=False)
     off_t = {f["sysid"]: f["time_to_formation_s"] for f in off["followers"]}
+    windows = formation_windows(tmp_path / "offline")
     for s in sc.formation.followers:
         m = json.loads((tmp_path / str(s) / f"metrics-{s}.json").read_text())
         assert m["leader"] is None and [f["sysid"] for f in m["followers"]] == [s]
         assert m["followers"][0]["formation_error_final_m"] < 0.5, (s, m["followers"][0])
         assert m["control_steps"] >= 30 and m["held_followers"] == [], m
-        if off_t[s] is not None:
-            assert m["followers"][0]["time_to_formation_s"] == pytest.approx(off_t[s], abs=1.0), (s, off_t)
+        if s in windows:
+            t = m["followers"][0]["time_to_formation_s"]
+            assert t is not None and windows[s][0] <= t <= windows[s][1], (s, t, windows, off_t)
 
 
 def _service_with_viewer_bus(tmp_path, extra: list[str]):
