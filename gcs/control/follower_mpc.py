@@ -391,7 +391,7 @@ class FollowerMpc:
             config.backend, self._hessian(), q0, self._amat[:4 * n], self._lb, self._ub, lower[:4 * n],
             upper[:4 * n], settings)
         self._bind_data()
-        self._maps: dict[tuple, np.ndarray] = {}  # (age, plan rows[, True: through the lag]) -> path map
+        self._maps: dict[tuple[int, int, bool], np.ndarray] = {}  # (age, plan rows, through the lag) -> path map
         self._last_plan: np.ndarray | None = None
         self._last_x0: np.ndarray | None = None
         self._last_applied = np.zeros((n, 3))
@@ -481,7 +481,7 @@ class FollowerMpc:
         x1 = self._mfull[self._nx:2 * self._nx] @ np.concatenate((self._last_x0, self._last_applied.ravel()))
         return x1[6:]
 
-    def _path_map(self, age: int, plan_len: int, lagged: bool = False) -> np.ndarray:
+    def _path_map(self, age: int, plan_len: int, lagged: bool) -> np.ndarray:
         """The linear map [x_j, plan_j] -> x_j^'s positions at h = 0..N (eq. (16)-(17)) (3N + 3)
         under the live info pattern and prediction, through the lag or not, cached."""
         cfg = self.config
@@ -490,7 +490,7 @@ class FollowerMpc:
                                cfg.prediction is NeighbourPrediction.CONSTANT_INPUT)
         if len(self._maps) > 256:  # ages of stale data: never unbounded
             self._maps.clear()
-        self._maps[(age, plan_len) if not lagged else (age, plan_len, True)] = m
+        self._maps[(age, plan_len, lagged)] = m
         return m
 
     @property
@@ -518,10 +518,10 @@ class FollowerMpc:
                 continue
             else:
                 age = max(0, int(round((now_s - data.t_s) / t_s)))
-            lag = j in self._lagged
-            m = maps.get((age, data.u_plan.shape[0], True) if lag else (age, data.u_plan.shape[0]))
+            key = (age, data.u_plan.shape[0], j in self._lagged)
+            m = maps.get(key)
             if m is None:
-                m = self._path_map(age, data.u_plan.shape[0], lag)
+                m = self._path_map(*key)
             m.dot(data.flat, out=paths[len(ids)])
             ids.append(j)
         return OtherPaths(np.array(ids, dtype=int), paths[:len(ids)].reshape(len(ids), n + 1, 3), self._paths_spec)
@@ -565,9 +565,9 @@ class FollowerMpc:
                     raise ValueError(f"no data for neighbour {j} (neighbours of this follower: {list(self._offsets)})")
                 raise ValueError(f"data under key {j} is from agent {data.sysid}")
             age = 1 if now_s is None else max(0, int(round((now_s - data.t_s) / t_s)))
-            m = maps.get((age, data.u_plan.shape[0]))
+            m = maps.get((age, data.u_plan.shape[0], False))  # (the cost's: the double integrator)
             if m is None:
-                m = self._path_map(age, data.u_plan.shape[0])
+                m = self._path_map(age, data.u_plan.shape[0], False)
             m.dot(data.flat, paths[slot])
         k = len(self._neighbour_ids)
         slot_ids = self._neighbour_ids  # the sysid in each slot in use
